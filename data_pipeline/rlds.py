@@ -1,0 +1,366 @@
+"""Reading Bridge-format RLDS episodes with tensorflow-datasets into validated `(s, a*, I)` tuples.
+
+The flow is: `open_builder` (a tfds dataset directory) -> `validate_schema` (against the Bridge
+schema, before any record is read) -> `iter_episodes` (this process's slice, deterministically
+shuffled, each episode checked as a whole) -> `iter_tuples` (one `StepTuple` per step, actions
+normalized with the dataset's statistics).
+
+Decisions on real-data quirks (each has a test):
+- `episode_metadata/has_image_*` is ignored: the debug set has it False on real pixels.
+- An episode whose last step lacks `is_last` is accepted as truncated and counted (the debug set
+  cuts episodes to 10 steps). `is_first` anywhere but step 0, or `is_last` before the last step,
+  means two episodes were merged: bad.
+- Optional features (`language_embedding`, other cameras, `reward`, metadata) may be absent.
+- Any image size is accepted; the consumer's `image_size` decides the output resolution.
+- An episode of length 1 is a valid episode with one tuple; an episode of length 0 is bad.
+- Bad records (non-finite action/state, empty instruction, empty episode, merged episodes) stop
+  the run (`on_bad="error"`) or skip the whole episode and count it (`on_bad="skip"`). A schema
+  problem (a required feature missing, or an action/state spec other than (7,)) concerns every
+  episode and always stops the run. (tfds cannot store steps with an open shape, so a wrongly
+  shaped action always shows in the spec; the per-episode shape check is a guard for other writers.)
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import glob
+import os
+from typing import Any, Iterator
+
+import numpy as np
+
+from rmjax.actions import ACTION_DIM, ActionStats, normalize
+from rmjax.errors import ConfigError, DataError
+from data_pipeline.images import decode_image
+from data_pipeline.tf_cpu import tf, tfds
+
+
+ON_BAD_CHOICES = ("error", "skip")
+# Step features the reader needs: name -> (expected shape, kind).
+REQUIRED_STEP_FEATURES = {
+    "observation/state": ((ACTION_DIM,), "tensor"),
+    "action": ((ACTION_DIM,), "tensor"),
+    "language_instruction": ((), "text"),
+    "is_first": ((), "scalar"),
+    "is_last": ((), "scalar"),
+}
+_MAX_EPISODE_LEN = 1 << 20
+
+
+@dataclasses.dataclass(frozen=True)
+class ReaderConfig:
+    """What to read and how. Validated on construction; saved with every run that uses it."""
+
+    data_dir: str
+    split: str = "train"
+    image_key: str = "image_0"
+    image_size: tuple[int, int] = (224, 224)  # (H, W) of decoded images
+    on_bad: str = "error"
+    shuffle: bool = True
+    seed: int = 0
+    shuffle_buffer: int = 256  # episodes held for the seeded shuffle
+    process_index: int | None = None  # None: jax.process_index()
+    process_count: int | None = None  # None: jax.process_count()
+
+    def __post_init__(self):
+        if self.on_bad not in ON_BAD_CHOICES:
+            raise ConfigError(f"on_bad must be one of {ON_BAD_CHOICES}, got {self.on_bad!r}")
+        size = tuple(int(s) for s in self.image_size)
+        if len(size) != 2 or min(size) < 1:
+            raise ConfigError(f"image_size must be (H, W) with H, W >= 1, got {self.image_size!r}")
+        object.__setattr__(self, "image_size", size)
+        if self.shuffle_buffer < 1:
+            raise ConfigError(f"shuffle_buffer must be >= 1, got {self.shuffle_buffer}")
+        if (self.process_index is None) != (self.process_count is None):
+            raise ConfigError("process_index and process_count must be given together")
+        if self.process_count is not None and not 0 <= self.process_index < self.process_count:
+            raise ConfigError(f"process_index {self.process_index} is outside 0..{self.process_count - 1}")
+
+    def processes(self) -> tuple[int, int]:
+        """(index, count) of this reader among all processes reading the split."""
+        if self.process_count is not None:
+            return self.process_index, self.process_count
+        import jax  # deferred: only multi-process runs need it here
+
+        return jax.process_index(), jax.process_count()
+
+
+@dataclasses.dataclass(frozen=True)
+class Schema:
+    """What `validate_schema` found: the parts of the feature spec the reader relies on."""
+
+    image_key: str
+    image_keys: tuple[str, ...]  # every camera present, primary first
+    image_shape: tuple[int | None, ...]
+    optional_present: tuple[str, ...]
+
+
+@dataclasses.dataclass
+class Episode:
+    """One validated episode, steps stacked. T >= 1."""
+
+    index: int  # position in the split, 0-based, stable across processes and shuffles
+    images: np.ndarray  # object [T] of encoded bytes (primary camera)
+    states: np.ndarray  # float32 [T, 7]
+    actions: np.ndarray  # float32 [T, 7]
+    instructions: list[str]  # [T]
+    truncated: bool  # the last step is not marked is_last
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+@dataclasses.dataclass
+class StepTuple:
+    """One `(s_t, a*_t, I)` tuple. The image stays encoded until `pixels()` is called."""
+
+    image: bytes = dataclasses.field(repr=False)
+    image_size: tuple[int, int]
+    state: np.ndarray  # float32 [7]
+    action: np.ndarray  # float32 [7], raw
+    action_norm: np.ndarray  # float32 [7], OpenVLA-normalized
+    instruction: str
+    episode_index: int
+    step: int
+
+    def pixels(self) -> np.ndarray:
+        """uint8 `[H, W, 3]` at `image_size`."""
+        return decode_image(self.image, self.image_size)
+
+
+class SkipCounter:
+    """Episodes skipped under `on_bad="skip"`, counted by reason."""
+
+    def __init__(self):
+        self.episodes = 0
+        self.reasons: collections.Counter[str] = collections.Counter()
+        self.examples: dict[str, str] = {}  # reason -> first full message, for the report
+
+    def add(self, err: DataError):
+        self.episodes += 1
+        self.reasons[err.reason] += 1
+        self.examples.setdefault(err.reason, str(err))
+
+
+def resolve_dataset_dir(data_dir: str) -> str:
+    """The tfds version folder (holding dataset_info.json) at or below `data_dir`.
+
+    Accepts the version folder itself, the dataset folder above it, or the data_dir above that,
+    as long as exactly one dataset version lies there.
+    """
+    path = os.path.abspath(os.path.expanduser(data_dir))
+    if not os.path.isdir(path):
+        raise ConfigError(f"dataset directory {data_dir!r} does not exist")
+    if os.path.isfile(os.path.join(path, "dataset_info.json")):
+        return path
+    found = sorted(os.path.dirname(p) for pattern in ("*/dataset_info.json", "*/*/dataset_info.json")
+                   for p in glob.glob(os.path.join(path, pattern)))
+    if len(found) == 1:
+        return found[0]
+    if not found:
+        raise ConfigError(f"{data_dir!r} holds no tfds dataset (no dataset_info.json in it or two levels "
+                          f"below); pass a folder like .../bridge_dataset/1.0.0")
+    raise ConfigError(f"{data_dir!r} holds {len(found)} datasets; pass one of: {', '.join(found)}")
+
+
+def open_builder(data_dir: str):
+    """The tfds builder of a dataset directory (see `resolve_dataset_dir` for what it accepts)."""
+    path = resolve_dataset_dir(data_dir)
+    try:
+        return tfds.builder_from_directory(path)
+    except Exception as e:  # tfds raises a variety of types for unreadable metadata
+        raise ConfigError(f"cannot open tfds dataset at {path!r}: {e}") from e
+
+
+def _flatten(features, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for name, feat in features.items():
+        key = f"{prefix}{name}"
+        if isinstance(feat, tfds.features.FeaturesDict):
+            out.update(_flatten(feat, key + "/"))
+        else:
+            out[key] = feat
+    return out
+
+
+def validate_schema(builder, image_key: str = "image_0", split: str | None = None) -> Schema:
+    """Check the feature spec against the Bridge schema before reading a record."""
+    source = builder.data_dir
+    if split is not None and split not in builder.info.splits:
+        raise ConfigError(f"dataset {source}: no split {split!r}; it has {sorted(builder.info.splits)}")
+    features = builder.info.features
+    if "steps" not in features or not isinstance(features["steps"], tfds.features.Dataset):
+        raise DataError("the dataset has no 'steps' sequence; this is not RLDS", source=source, feature="steps")
+    steps = _flatten(features["steps"].feature)
+    for name, (shape, kind) in REQUIRED_STEP_FEATURES.items():
+        if name not in steps:
+            raise DataError("required feature missing from the dataset's spec", source=source, feature=name)
+        feat = steps[name]
+        if kind == "text":
+            if not isinstance(feat, tfds.features.Text):
+                raise DataError(f"expected a Text feature, found {type(feat).__name__}", source=source, feature=name)
+            continue
+        got = tuple(feat.shape)
+        if got != shape:
+            raise DataError(f"spec shape {got} does not match the Bridge schema's {shape}", source=source, feature=name)
+    image_name = f"observation/{image_key}"
+    if image_name not in steps:
+        cameras = sorted(k for k, v in steps.items() if isinstance(v, tfds.features.Image))
+        raise DataError(f"primary image missing (image key {image_key!r}); images in the spec: {cameras}",
+                        source=source, feature=image_name)
+    image = steps[image_name]
+    if not isinstance(image, tfds.features.Image) or image.shape[-1] != 3:
+        raise DataError(f"expected an RGB Image feature, found {image!r}", source=source, feature=image_name)
+    others = sorted(k.split("/", 1)[1] for k, v in steps.items()
+                    if k.startswith("observation/") and isinstance(v, tfds.features.Image) and k != image_name)
+    optional = tuple(n for n in ("language_embedding", "reward", "discount", "is_terminal") if n in steps)
+    return Schema(image_key=image_key, image_keys=(image_key, *others), image_shape=tuple(image.shape),
+                  optional_present=optional)
+
+
+def _episode_offsets(builder, split: str) -> dict[str, int]:
+    """Shard file name -> index of its first episode in the split, to turn tfds ids into indices."""
+    info = builder.info.splits[split]
+    offsets, start = {}, 0
+    for name, length in zip(info.filenames, info.shard_lengths):
+        offsets[os.path.basename(name)] = start
+        start += length
+    return offsets
+
+
+def _episode_index(tfds_id: bytes, offsets: dict[str, int]) -> int:
+    file_name, record = tfds_id.decode().rsplit("__", 1)
+    return offsets[file_name] + int(record)
+
+
+def _tf_episodes(builder, cfg: ReaderConfig, schema: Schema, slice_index: int, slice_count: int):
+    """tf.data of this process's episodes with steps stacked into `[T, ...]` tensors."""
+    decoders = {"steps": {"observation": {k: tfds.decode.SkipDecoding() for k in schema.image_keys}}}
+    split = tfds.even_splits(cfg.split, slice_count)[slice_index] if slice_count > 1 else cfg.split
+    # Order comes from our own seeded shuffle and indices from tfds ids, so tfds' guard for
+    # datasets written in order (disable_shuffling) does not apply.
+    read_config = tfds.ReadConfig(add_tfds_id=True, shuffle_seed=cfg.seed if cfg.shuffle else None,
+                                  enable_ordering_guard=False)
+    ds = builder.as_dataset(split=split, decoders=decoders, shuffle_files=cfg.shuffle, read_config=read_config)
+
+    @tf.autograph.experimental.do_not_convert
+    def stack(episode):
+        batched = episode["steps"].map(lambda s: {
+            "image": s["observation"][cfg.image_key],
+            "state": s["observation"]["state"],
+            "action": s["action"],
+            "instruction": s["language_instruction"],
+            "is_first": s["is_first"],
+            "is_last": s["is_last"],
+        }).batch(_MAX_EPISODE_LEN)
+        # An empty episode yields no batch at all; a zero-length stand-in keeps it visible.
+        empty = tf.nest.map_structure(
+            lambda spec: tf.zeros([0] + [d if d is not None else 0 for d in spec.shape[1:]], spec.dtype),
+            batched.element_spec)
+        one = batched.concatenate(tf.data.Dataset.from_tensors(empty)).take(1)
+        return {"id": episode["tfds_id"], "steps": one.get_single_element()}
+
+    return ds.map(stack, num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
+
+
+def _check_episode(raw: dict, index: int, cfg: ReaderConfig, source: str) -> Episode:
+    """Validate one stacked episode; raise DataError naming the first problem found."""
+    steps = raw["steps"]
+    where = dict(source=source, split=cfg.split, episode=index)
+    n = len(steps["is_first"])
+    if n == 0:
+        raise DataError("empty episode (0 steps)", feature="steps", **where)
+    arrays = {}
+    for name, key in (("observation/state", "state"), ("action", "action")):
+        value = np.asarray(steps[key])
+        if value.ndim != 2 or value.shape[1] != ACTION_DIM:
+            raise DataError(f"wrong shape {tuple(value.shape[1:])}, expected ({ACTION_DIM},)",
+                            feature=name, step=0, **where)
+        bad = ~np.isfinite(value)
+        if bad.any():
+            t, d = map(int, np.argwhere(bad)[0])
+            raise DataError(f"non-finite value ({value[t, d]}) at dim {d}", feature=name, step=t, **where)
+        arrays[key] = value.astype(np.float32, copy=False)
+    instructions = [s.decode("utf-8", errors="replace").strip() for s in steps["instruction"]]
+    for t, text in enumerate(instructions):
+        if not text:
+            raise DataError("empty instruction", feature="language_instruction", step=t, **where)
+    is_first, is_last = np.asarray(steps["is_first"], bool), np.asarray(steps["is_last"], bool)
+    if not is_first[0]:
+        raise DataError("first step is not marked is_first", feature="is_first", step=0, **where)
+    if is_first[1:].any():
+        t = int(np.argmax(is_first[1:])) + 1
+        raise DataError("is_first inside the episode (merged episodes?)", feature="is_first", step=t, **where)
+    if is_last[:-1].any():
+        t = int(np.argmax(is_last[:-1]))
+        raise DataError("is_last before the final step (merged episodes?)", feature="is_last", step=t, **where)
+    return Episode(index=index, images=np.asarray(steps["image"], dtype=object), states=arrays["state"],
+                   actions=arrays["action"], instructions=instructions, truncated=not bool(is_last[-1]))
+
+
+def _seeded_shuffle(items: Iterator, buffer: int, seed: list[int]) -> Iterator:
+    """A shuffle buffer driven by numpy's seeded generator, so the order depends on the seed alone."""
+    rng = np.random.default_rng(seed)
+    pool = []
+    for item in items:
+        if len(pool) < buffer:
+            pool.append(item)
+            continue
+        j = int(rng.integers(buffer))
+        yield pool[j]
+        pool[j] = item
+    for j in rng.permutation(len(pool)):
+        yield pool[j]
+
+
+def iter_episodes(cfg: ReaderConfig, skips: SkipCounter | None = None,
+                  schema: Schema | None = None) -> Iterator[Episode]:
+    """This process's episodes of `cfg.split`, validated, in a seeded order.
+
+    Processes take disjoint, contiguous slices of the split (tfds even splits), so all of them
+    together read every episode exactly once. Bad episodes raise `DataError` or, with
+    `on_bad="skip"`, are counted in `skips` and left out whole.
+    """
+    builder = open_builder(cfg.data_dir)
+    schema = schema or validate_schema(builder, cfg.image_key, cfg.split)
+    index, count = cfg.processes()
+    offsets = _episode_offsets(builder, cfg.split)
+    source = cfg.data_dir
+
+    def checked():
+        for raw in tfds.as_numpy(_tf_episodes(builder, cfg, schema, index, count)):
+            ep_index = _episode_index(raw["id"], offsets)
+            try:
+                yield _check_episode(raw, ep_index, cfg, source)
+            except DataError as err:
+                if cfg.on_bad == "error":
+                    raise
+                if skips is not None:
+                    skips.add(err)
+
+    episodes = checked()
+    if cfg.shuffle:
+        # Each process shuffles its own slice; the seed is shared, the stream differs per slice.
+        episodes = _seeded_shuffle(episodes, cfg.shuffle_buffer, [cfg.seed, index])
+    yield from episodes
+
+
+def episode_tuples(ep: Episode, stats: ActionStats, image_size: tuple[int, int]) -> Iterator[StepTuple]:
+    """The `StepTuple`s of one episode, in step order."""
+    norm = normalize(ep.actions, stats).astype(np.float32)
+    for t in range(len(ep)):
+        yield StepTuple(image=ep.images[t], image_size=image_size, state=ep.states[t], action=ep.actions[t],
+                        action_norm=norm[t], instruction=ep.instructions[t], episode_index=ep.index, step=t)
+
+
+def iter_tuples(cfg: ReaderConfig, stats: ActionStats, skips: SkipCounter | None = None) -> Iterator[StepTuple]:
+    """This process's `(s, a*, I)` tuples, episode by episode (steps of one episode stay together)."""
+    for ep in iter_episodes(cfg, skips):
+        yield from episode_tuples(ep, stats, cfg.image_size)
+
+
+def whole_split(cfg: ReaderConfig) -> ReaderConfig:
+    """The same reader over the whole split in file order: for statistics and summaries, which
+    every process must compute over the same data, not over its own slice."""
+    return dataclasses.replace(cfg, shuffle=False, process_index=0, process_count=1)

@@ -1,0 +1,1 @@
+"""experiments: the runs users launch (the `rmjax` command line, sweeps, reports, benchmarks)."""

@@ -1,0 +1,68 @@
+"""The `rmjax` command line. Each command is a thin layer over library code in the other packages.
+
+Bad input (a `rmjax.errors.UserError`) prints one line, `rmjax: error: ...`, on stderr and exits
+with code 2; stdout carries only the command's result (JSON where a program would read it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from rmjax.errors import EXIT_USER_ERROR, UserError
+
+
+def _cmd_data_inspect(args: argparse.Namespace) -> int:
+    from data_pipeline.rlds import ReaderConfig
+    from data_pipeline.summary import summarize
+
+    cfg = ReaderConfig(data_dir=args.data_dir, split=args.split, image_key=args.image_key, on_bad=args.on_bad)
+    summary = summarize(cfg, progress=not args.no_progress and sys.stderr.isatty())
+    json.dump(summary, sys.stdout, indent=None if args.compact else 2)
+    sys.stdout.write("\n")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rmjax",
+        description="Train and evaluate action verifiers for robot VLA policies (RoboMonkey method) in JAX.",
+        epilog="Run 'rmjax COMMAND --help' for a command's flags. Exit codes: 0 ok, 2 bad input.")
+    groups = parser.add_subparsers(dest="group", metavar="COMMAND", required=True)
+
+    data = groups.add_parser("data", help="read and check Bridge-format RLDS datasets",
+                             description="Read and check Bridge-format RLDS datasets (tensorflow-datasets).")
+    data_cmds = data.add_subparsers(dest="cmd", metavar="SUBCOMMAND", required=True)
+    inspect = data_cmds.add_parser(
+        "inspect", help="validate a split and print its summary as JSON",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        description=(
+            "Validate every episode of a split against the Bridge RLDS schema and print one JSON "
+            "object on stdout: episodes, steps, distinct instructions, image keys and shape, action "
+            "statistics (q01, q99, mean, std, min, max per dim) and what was skipped."))
+    inspect.add_argument("data_dir", metavar="DATA_DIR",
+                         help="tfds dataset folder: the version folder (…/bridge_dataset/1.0.0) or a folder "
+                              "above it that holds exactly one dataset")
+    inspect.add_argument("--split", default="train", help="split to read, e.g. train or val")
+    inspect.add_argument("--on-bad", choices=("error", "skip"), default="error",
+                         help="on a malformed episode: stop with exit code 2 and one line naming split, "
+                              "episode, step and feature (error), or leave the episode out and count it (skip)")
+    inspect.add_argument("--image-key", default="image_0", help="observation key of the primary camera")
+    inspect.add_argument("--compact", action="store_true", help="print the JSON on one line")
+    inspect.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    inspect.set_defaults(func=_cmd_data_inspect)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except UserError as e:
+        print(f"rmjax: error: {e}", file=sys.stderr)
+        return EXIT_USER_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())
