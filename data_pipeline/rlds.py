@@ -219,58 +219,63 @@ def validate_schema(builder, image_key: str = "image_0", split: str | None = Non
                   optional_present=optional)
 
 
-def _episode_offsets(builder, split: str) -> dict[str, int]:
-    """Shard file name -> index of its first episode in the split, to turn tfds ids into indices."""
-    info = builder.info.splits[split]
-    offsets, start = {}, 0
-    for name, length in zip(info.filenames, info.shard_lengths):
-        offsets[os.path.basename(name)] = start
-        start += length
-    return offsets
+def slice_bounds(num_episodes: int, index: int, count: int) -> tuple[int, int]:
+    """Episodes [start, stop) of process `index` of `count`: contiguous, near-equal, covering all."""
+    return num_episodes * index // count, num_episodes * (index + 1) // count
 
 
-def _episode_index(tfds_id: bytes, offsets: dict[str, int]) -> int:
-    file_name, record = tfds_id.decode().rsplit("__", 1)
-    return offsets[file_name] + int(record)
+# Keys of a stacked episode -> the step features they are parsed from (plus "image", the primary camera).
+_STEP_FIELDS = {"state": "observation/state", "action": "action", "instruction": "language_instruction",
+                "is_first": "is_first", "is_last": "is_last"}
 
 
 def _tf_episodes(builder, cfg: ReaderConfig, schema: Schema, slice_index: int, slice_count: int):
-    """tf.data of this process's episodes with steps stacked into `[T, ...]` tensors."""
-    decoders = {"steps": {"observation": {k: tfds.decode.SkipDecoding() for k in schema.image_keys}}}
-    split = tfds.even_splits(cfg.split, slice_count)[slice_index] if slice_count > 1 else cfg.split
-    # Order comes from our own seeded shuffle and indices from tfds ids, so tfds' guard for
-    # datasets written in order (disable_shuffling) does not apply.
-    read_config = tfds.ReadConfig(add_tfds_id=True, shuffle_seed=cfg.seed if cfg.shuffle else None,
-                                  enable_ordering_guard=False)
-    ds = builder.as_dataset(split=split, decoders=decoders, shuffle_files=cfg.shuffle, read_config=read_config)
+    """tf.data of `(episode index, {field: [T, ...]})` for this process's slice of the split.
 
-    @tf.autograph.experimental.do_not_convert
-    def stack(episode):
-        batched = episode["steps"].map(lambda s: {
-            "image": s["observation"][cfg.image_key],
-            "state": s["observation"]["state"],
-            "action": s["action"],
-            "instruction": s["language_instruction"],
-            "is_first": s["is_first"],
-            "is_last": s["is_last"],
-        }).batch(_MAX_EPISODE_LEN)
-        # An empty episode yields no batch at all; a zero-length stand-in keeps it visible.
-        empty = tf.nest.map_structure(
-            lambda spec: tf.zeros([0] + [d if d is not None else 0 for d in spec.shape[1:]], spec.dtype),
-            batched.element_spec)
-        one = batched.concatenate(tf.data.Dataset.from_tensors(empty)).take(1)
-        return {"id": episode["tfds_id"], "steps": one.get_single_element()}
+    Records are parsed with `tf.io.parse_single_example` against the dataset's own tfds example
+    spec rather than through `builder.as_dataset`, whose per-episode nested step datasets cost
+    about 200 ms an episode; parsing the flat record stacks the steps in well under 1 ms.
+    """
+    if builder.info.file_format is not None and builder.info.file_format.value != "tfrecord":
+        raise ConfigError(f"dataset {cfg.data_dir}: file format {builder.info.file_format.value!r} is not "
+                          f"supported yet (only tfrecord)")
+    info = builder.info.splits[cfg.split]
+    start, stop = slice_bounds(info.num_examples, slice_index, slice_count)
+    pieces, offset = [], 0
+    for name, length in zip(info.filenames, info.shard_lengths):
+        lo, hi = max(start, offset), min(stop, offset + length)
+        if lo < hi:
+            records = tf.data.TFRecordDataset(os.path.join(builder.data_dir, name)).skip(lo - offset).take(hi - lo)
+            pieces.append(tf.data.Dataset.zip(tf.data.Dataset.range(lo, hi), records))
+        offset += length
+    if cfg.shuffle and len(pieces) > 1:  # shard order varies with the seed; episodes are shuffled later
+        pieces = [pieces[i] for i in np.random.default_rng(cfg.seed).permutation(len(pieces))]
+    if not pieces:
+        return tf.data.Dataset.range(0).map(lambda i: (i, {}))
+    ds = pieces[0]
+    for piece in pieces[1:]:
+        ds = ds.concatenate(piece)
+    all_specs = builder.info.features.tf_example_spec
+    fields = {**_STEP_FIELDS, "image": f"observation/{schema.image_key}"}
+    spec = {f"steps/{name}": all_specs[f"steps/{name}"] for name in fields.values()}
 
-    return ds.map(stack, num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
+    def parse(index, record):
+        parsed = tf.io.parse_single_example(record, spec)
+        return index, {key: parsed[f"steps/{name}"] for key, name in fields.items()}
+
+    return ds.map(parse, num_parallel_calls=tf.data.AUTOTUNE, deterministic=True).prefetch(tf.data.AUTOTUNE)
 
 
-def _check_episode(raw: dict, index: int, cfg: ReaderConfig, source: str) -> Episode:
+def _check_episode(steps: dict, index: int, cfg: ReaderConfig, source: str) -> Episode:
     """Validate one stacked episode; raise DataError naming the first problem found."""
-    steps = raw["steps"]
     where = dict(source=source, split=cfg.split, episode=index)
     n = len(steps["is_first"])
     if n == 0:
         raise DataError("empty episode (0 steps)", feature="steps", **where)
+    for key, value in steps.items():
+        if len(value) != n:  # every step field is stored as its own list in the record
+            feature = _STEP_FIELDS.get(key, f"observation/{cfg.image_key}")
+            raise DataError(f"{len(value)} values for {n} steps", feature=feature, **where)
     arrays = {}
     for name, key in (("observation/state", "state"), ("action", "action")):
         value = np.asarray(steps[key])
@@ -318,21 +323,19 @@ def iter_episodes(cfg: ReaderConfig, skips: SkipCounter | None = None,
                   schema: Schema | None = None) -> Iterator[Episode]:
     """This process's episodes of `cfg.split`, validated, in a seeded order.
 
-    Processes take disjoint, contiguous slices of the split (tfds even splits), so all of them
+    Processes take disjoint, contiguous slices of the split (`slice_bounds`), so all of them
     together read every episode exactly once. Bad episodes raise `DataError` or, with
     `on_bad="skip"`, are counted in `skips` and left out whole.
     """
     builder = open_builder(cfg.data_dir)
     schema = schema or validate_schema(builder, cfg.image_key, cfg.split)
     index, count = cfg.processes()
-    offsets = _episode_offsets(builder, cfg.split)
     source = cfg.data_dir
 
     def checked():
-        for raw in tfds.as_numpy(_tf_episodes(builder, cfg, schema, index, count)):
-            ep_index = _episode_index(raw["id"], offsets)
+        for ep_index, steps in _tf_episodes(builder, cfg, schema, index, count).as_numpy_iterator():
             try:
-                yield _check_episode(raw, ep_index, cfg, source)
+                yield _check_episode(steps, int(ep_index), cfg, source)
             except DataError as err:
                 if cfg.on_bad == "error":
                     raise

@@ -1,0 +1,65 @@
+"""`make demo`: the stages of rmjax that exist so far, run end to end on the embedded data.
+
+Today that is the data stage: validate the real Bridge V2 debug episodes (when the shared folder
+is present), cache their action statistics next to the run's outputs, and stream a few
+`(s, a*, I)` tuples with their action tokens. Stages not built yet are listed, not faked.
+Outputs go to `runs/demo/` (resolved config, summary JSON, report).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+
+from data_pipeline.rlds import ReaderConfig, iter_tuples
+from data_pipeline.stats import load_or_compute_stats
+from data_pipeline.summary import summarize
+from rmjax.actions import encode
+from rmjax.errors import EXIT_USER_ERROR, UserError
+from rmjax.fileio import atomic_write_json, atomic_write_text
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+DEBUG_SET = os.path.join(HERE, "..", "..", "shared", "data", "bridge_debug", "bridge_dataset", "1.0.0")
+NOT_BUILT = ["sim_mjx demos (issue 3)", "base policy + preference generation (issue 4)",
+             "verifier training (issue 5)", "RoboMonkey selection + closed loop (issue 6)",
+             "scaling sweeps and reports (issue 7)"]
+VOCAB = 32000  # LLaMA's text vocabulary: action tokens are ids 31744..31999
+
+
+def main(out: str = os.path.join("runs", "demo")) -> int:
+    data_dir = os.path.abspath(os.environ.get("RMJAX_DEMO_DATA", DEBUG_SET))
+    if not os.path.isdir(data_dir):
+        print(f"demo: no dataset at {data_dir}; set RMJAX_DEMO_DATA to a Bridge-format RLDS folder. "
+              f"(The sim_mjx demo source is not built yet.)", file=sys.stderr)
+        return EXIT_USER_ERROR
+    os.makedirs(out, exist_ok=True)
+    cfg = ReaderConfig(data_dir=data_dir, split="train", image_size=(224, 224), process_index=0, process_count=1)
+    atomic_write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
+    try:
+        summaries = {split: summarize(dataclasses.replace(cfg, split=split), progress=True) for split in ("train", "val")}
+        stats = load_or_compute_stats(cfg, out)
+        tuples = [t for _, t in zip(range(3), iter_tuples(cfg, stats))]
+    except UserError as e:
+        print(f"demo: error: {e}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    atomic_write_json(os.path.join(out, "summary.json"), summaries)
+    lines = ["# rmjax demo", "", f"Dataset: `{data_dir}`", ""]
+    for split, s in summaries.items():
+        lines.append(f"- {split}: {s['episodes']} episodes, {s['steps']} steps, {s['instructions']} instructions, "
+                     f"images {s['image_shape']}, skipped {s['skipped_episodes']}")
+    lines += ["", "First tuples (train, seeded order):", "", "| episode | step | instruction | action tokens |",
+              "| --- | --- | --- | --- |"]
+    for t in tuples:
+        lines.append(f"| {t.episode_index} | {t.step} | {t.instruction} | {encode(t.action, VOCAB, stats).tolist()} |")
+    lines += ["", "Not built yet: " + "; ".join(NOT_BUILT) + "."]
+    report = "\n".join(lines) + "\n"
+    atomic_write_text(os.path.join(out, "report.md"), report)
+    print(report)
+    print(f"wrote {out}/config.json, summary.json, report.md and the cached action statistics")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
