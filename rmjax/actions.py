@@ -149,14 +149,18 @@ def tokenize(normalized, vocab_size: int):
     return (vocab_size - bins).astype(np.int32)
 
 
+def bins_to_normalized(bins):
+    """Bin numbers `d` in 1..256 (any shape) -> bin centres, float32; bins 255 and 256 share the last."""
+    xp = _xp(bins)
+    return xp.asarray(BIN_CENTERS, dtype=np.float32)[xp.clip(xp.asarray(bins) - 1, 0, NUM_BINS - 2)]
+
+
 def detokenize(token_ids, vocab_size: int):
     """Token ids `[..., 7]` -> normalized actions `[..., 7]` (bin centres, float32)."""
     _check_vocab(vocab_size)
-    xp = _xp(token_ids)
-    ids = xp.asarray(token_ids)
+    ids = _xp(token_ids).asarray(token_ids)
     _check_last_dim(ids, "detokenize")
-    index = xp.clip(vocab_size - ids - 1, 0, NUM_BINS - 2)
-    return xp.asarray(BIN_CENTERS, dtype=np.float32)[index]
+    return bins_to_normalized(vocab_size - ids)
 
 
 def encode(actions, vocab_size: int, stats: ActionStats = BRIDGE_V2_STATS):

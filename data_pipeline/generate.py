@@ -1,0 +1,267 @@
+"""Sharded, resumable generation of preference groups (`rmjax prefs generate`).
+
+Work is split twice, both deterministically: processes read disjoint slices of the split (the
+reader's `process_index`/`process_count`), and each process cuts its seeded tuple stream into
+shards of `groups_per_shard` tuples. Shard `j` of process `p` uses the random key
+`fold_in(fold_in(fold_in(key(seed), p), j), batch)` for its batches, so it can be made again, alone,
+with the same bytes. A re-run after an interruption therefore keeps the shards its manifest
+lists (checksums verified), skips their tuples in the stream, and makes only the rest; the result
+is byte-identical to an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import itertools
+import json
+import os
+import sys
+from typing import Callable, Iterator
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from tqdm import tqdm
+
+from rmjax.actions import ActionStats
+from rmjax.errors import ConfigError, DataError
+from rmjax.fileio import atomic_write_json
+from rmjax.instructions import DEFAULT_MAX_LEN, encode_instructions
+from rmjax.samplers import Sampler
+from data_pipeline import shards
+from data_pipeline.images import decode_images
+from data_pipeline.preferences import comparison_counts, make_clusterer
+from data_pipeline.rlds import ReaderConfig, StepTuple, iter_tuples, open_builder
+from data_pipeline.stats import load_or_compute_stats
+
+SAMPLER_CHOICES = ("policy", "gaussian", "random")
+STATS_FILE = "stats.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class PrefsConfig:
+    """Everything that determines the bytes of the output. Saved as OUT/config.json."""
+
+    data_dir: str
+    policy: str  # a policy run directory, or "random" for the policy-free sampler
+    split: str = "train"
+    image_key: str = "image_0"
+    on_bad: str = "error"
+    sampler: str = "policy"  # policy samples | Gaussian fitted on gaussian_base policy samples | random
+    n: int = 64
+    k: int = 8
+    temperature: float = 1.0
+    gaussian_base: int = 4
+    seed: int = 0
+    groups_per_shard: int = 1024
+    batch_size: int = 64
+    kmeans_iters: int = 20
+    num_processes: int = 1
+
+    def __post_init__(self):
+        if self.sampler not in SAMPLER_CHOICES:
+            raise ConfigError(f"sampler must be one of {SAMPLER_CHOICES}, got {self.sampler!r}")
+        if self.policy == "random":  # no policy: the only sampler there is, recorded as such
+            if self.sampler == "gaussian":
+                raise ConfigError("the gaussian sampler needs a policy run to fit on; --policy random has none")
+            object.__setattr__(self, "sampler", "random")
+        if self.k < 2:
+            raise ConfigError(f"k must be at least 2 (a group needs a pair), got {self.k}")
+        if self.k > self.n:
+            raise ConfigError(f"k ({self.k}) cannot exceed n ({self.n}): K representatives come from N samples")
+        for name in ("groups_per_shard", "batch_size", "kmeans_iters", "num_processes"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.temperature < 0:
+            raise ConfigError(f"temperature must be >= 0, got {self.temperature}")
+        if self.sampler == "gaussian" and self.gaussian_base < 2:
+            raise ConfigError(f"gaussian_base must be >= 2 for a covariance, got {self.gaussian_base}")
+        object.__setattr__(self, "data_dir", os.path.abspath(self.data_dir))
+        if self.policy != "random":
+            object.__setattr__(self, "policy", os.path.abspath(self.policy))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def reader(self, process_index: int) -> ReaderConfig:
+        return ReaderConfig(data_dir=self.data_dir, split=self.split, image_key=self.image_key, on_bad=self.on_bad,
+                            seed=self.seed, process_index=process_index, process_count=self.num_processes)
+
+
+def check_config(cfg: PrefsConfig, out: str) -> bool:
+    """True if OUT/config.json exists and equals `cfg`, False if absent; a different one is an error
+    (no silent mixing of two configs in one folder)."""
+    path = os.path.join(out, "config.json")
+    if not os.path.exists(path):
+        return False
+    with open(path) as f:
+        existing = json.load(f)
+    wanted = cfg.to_dict()
+    if existing != wanted:
+        diff = sorted(k for k in set(existing) | set(wanted) if existing.get(k) != wanted.get(k))
+        detail = ", ".join(f"{k}: {existing.get(k)!r} there vs {wanted.get(k)!r} now" for k in diff)
+        raise ConfigError(f"{out} holds preferences of another config ({detail}); use a new --out "
+                          f"or the same flags to resume")
+    return True
+
+
+def _verified_prefix(out: str, manifest: dict) -> list[dict]:
+    """The listed shards that still exist with their recorded checksum, up to the first that does not."""
+    kept = []
+    for entry in manifest["shards"]:
+        path = os.path.join(out, entry["file"])
+        if not os.path.exists(path) or shards.file_sha256(path) != entry["sha256"]:
+            break
+        kept.append(entry)
+    return kept
+
+
+def _chunks(items: Iterator, size: int) -> Iterator[list]:
+    while True:
+        chunk = list(itertools.islice(items, size))
+        if not chunk:
+            return
+        yield chunk
+
+
+def sampler_inputs(sampler: Sampler) -> tuple[tuple[int, int] | None, int]:
+    """(image size the sampler wants or None, instruction length) from the sampler or its base."""
+    inner = getattr(sampler, "base", sampler)
+    return getattr(inner, "image_size", None), getattr(inner, "instruction_len", DEFAULT_MAX_LEN)
+
+
+class _BatchRunner:
+    """Sampling + clustering of one padded batch, jitted once, batch sharded over local devices."""
+
+    def __init__(self, cfg: PrefsConfig, sampler: Sampler, stats: ActionStats):
+        self.cfg = cfg
+        self.image_size, self.instruction_len = sampler_inputs(sampler)
+        devices = jax.local_devices()
+        # The batch splits evenly over as many local devices as divide it.
+        count = max(d for d in range(1, len(devices) + 1) if cfg.batch_size % d == 0)
+        self.mesh = Mesh(np.array(devices[:count]), ("data",))
+        self.sharding = NamedSharding(self.mesh, PartitionSpec("data"))
+        cluster = make_clusterer(stats, cfg.k, cfg.kmeans_iters)
+        n, temperature = cfg.n, cfg.temperature
+
+        @jax.jit
+        def run(rng, obs, instructions, a_star):
+            sample_rng, cluster_rng = jax.random.split(rng)
+            samples = sampler.sample(sample_rng, obs, instructions, n, temperature)
+            return cluster(cluster_rng, samples.astype(jnp.float32), a_star)
+
+        self.run = run
+
+    def __call__(self, rng, batch: list[StepTuple]):
+        b = self.cfg.batch_size
+        rows = batch + [batch[-1]] * (b - len(batch))  # pad to one shape: one compilation
+        obs = {"state": np.stack([t.state for t in rows])}
+        if self.image_size is not None:
+            obs["image"] = decode_images([t.image for t in rows], self.image_size)
+        put = lambda x: jax.device_put(x, self.sharding)
+        obs = {k: put(v) for k, v in obs.items()}
+        instructions = put(encode_instructions([t.instruction for t in rows], self.instruction_len))
+        a_star = put(np.stack([t.action for t in rows]))
+        chosen, err, valid = self.run(rng, obs, instructions, a_star)
+        n = len(batch)
+        return np.asarray(chosen)[:n], np.asarray(err)[:n], np.asarray(valid)[:n]
+
+
+def _shard_groups(runner: _BatchRunner, key, tuples: list[StepTuple]):
+    """Groups of one shard, plus its summary counts."""
+    groups, comparisons, ties, errs = [], 0, 0, []
+    for b, start in enumerate(range(0, len(tuples), runner.cfg.batch_size)):
+        batch = tuples[start:start + runner.cfg.batch_size]
+        chosen, err, valid = runner(jax.random.fold_in(key, b), batch)
+        for t, a, e, v in zip(batch, chosen, err, valid):
+            c, tie = comparison_counts(e, v)
+            comparisons += c
+            ties += tie
+            errs.append(e[v])
+            groups.append({"actions": a, "nrmse": e, "valid": v, "a_star": t.action, "state": t.state,
+                           "image": t.image, "instruction": t.instruction, "episode": t.episode_index,
+                           "step": t.step})
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    summary = {"groups": len(groups), "comparisons": comparisons, "ties": ties, "valid_actions": int(e.size),
+               "nrmse_sum": float(e.sum()), "nrmse_min": float(e.min()) if e.size else None,
+               "nrmse_max": float(e.max()) if e.size else None}
+    return groups, summary
+
+
+def generate(cfg: PrefsConfig, out: str, process_index: int, make_sampler: Callable[[ActionStats], Sampler],
+             progress: bool = False) -> dict:
+    """Generate (or resume) this process's shards under `out`; returns its manifest."""
+    if not 0 <= process_index < cfg.num_processes:
+        raise ConfigError(f"process index {process_index} is outside 0..{cfg.num_processes - 1}")
+    builder = open_builder(cfg.data_dir)  # fail on a bad path before writing anything
+    if cfg.split not in builder.info.splits:
+        raise ConfigError(f"dataset {cfg.data_dir}: no split {cfg.split!r}; it has {sorted(builder.info.splits)}")
+    if builder.info.splits[cfg.split].num_examples == 0:
+        raise DataError("the split has no episodes to generate preferences from", source=cfg.data_dir,
+                        split=cfg.split)
+    if cfg.policy != "random" and not os.path.isdir(cfg.policy):
+        raise ConfigError(f"policy run {cfg.policy!r} does not exist (train one with 'rmjax policy train')")
+    resuming = check_config(cfg, out)
+    reader = cfg.reader(process_index)
+    stats = load_or_compute_stats(reader, out)
+    sampler = make_sampler(stats)  # a bad checkpoint fails here, before config or shards are written
+    if not resuming:
+        atomic_write_json(os.path.join(out, "config.json"), cfg.to_dict())
+    # The loader tokenizes actions with the dataset's statistics; it reads them from here.
+    atomic_write_json(os.path.join(out, STATS_FILE), stats.to_dict())
+    mpath = shards.manifest_path(out, process_index, cfg.num_processes)
+    manifest = shards.load_manifest(mpath) or {"process_index": process_index, "num_processes": cfg.num_processes,
+                                               "shards": [], "complete": False}
+    if manifest["complete"] and _verified_prefix(out, manifest) == manifest["shards"]:
+        return manifest
+    manifest["shards"] = _verified_prefix(out, manifest)
+    manifest["complete"] = False
+    for stray in glob.glob(os.path.join(out, f"groups-{shards.process_tag(process_index, cfg.num_processes)}-*.tmp")):
+        os.unlink(stray)
+
+    runner = _BatchRunner(cfg, sampler, stats)
+    base_key = jax.random.fold_in(jax.random.key(cfg.seed), process_index)
+    done = len(manifest["shards"])
+    total = stats.num_transitions // cfg.num_processes if stats.num_transitions else None
+    bar = tqdm(total=total, unit="tuple", file=sys.stderr, disable=not progress, desc=f"prefs p{process_index}")
+    for j, chunk in enumerate(_chunks(iter_tuples(reader, stats), cfg.groups_per_shard)):
+        bar.update(len(chunk))
+        if j < done:
+            continue  # made before the interruption; its tuples are read to keep the stream aligned
+        groups, summary = _shard_groups(runner, jax.random.fold_in(base_key, j), chunk)
+        name = shards.shard_name(process_index, cfg.num_processes, j)
+        count, digest = shards.write_shard(os.path.join(out, name), (shards.encode_group(g) for g in groups))
+        manifest["shards"].append({"file": name, "index": j, "sha256": digest, **summary})
+        shards.save_manifest(mpath, manifest)
+    bar.close()
+    manifest["complete"] = True
+    shards.save_manifest(mpath, manifest)
+    return manifest
+
+
+def summarize_prefs(out: str) -> dict:
+    """What `rmjax prefs inspect` prints: counts over every process's manifest."""
+    path = os.path.join(out, "config.json")
+    if not os.path.exists(path):
+        raise ConfigError(f"{out!r} is not a preference folder (no config.json)")
+    with open(path) as f:
+        cfg = json.load(f)
+    manifests = shards.all_manifests(out)
+    entries = [s for m in manifests for s in m["shards"]]
+    valid = sum(s["valid_actions"] for s in entries)
+    mins = [s["nrmse_min"] for s in entries if s["nrmse_min"] is not None]
+    maxs = [s["nrmse_max"] for s in entries if s["nrmse_max"] is not None]
+    present = {m["process_index"] for m in manifests if m["num_processes"] == cfg["num_processes"]}
+    return {
+        "groups": sum(s["groups"] for s in entries),
+        "comparisons": sum(s["comparisons"] for s in entries),
+        "ties": sum(s["ties"] for s in entries),
+        "k": cfg["k"], "n": cfg["n"], "sampler": cfg["sampler"], "policy": cfg["policy"],
+        "shards": len(entries),
+        "processes": cfg["num_processes"],
+        "complete": present == set(range(cfg["num_processes"])) and all(m["complete"] for m in manifests),
+        "nrmse": {"mean": sum(s["nrmse_sum"] for s in entries) / valid if valid else None,
+                  "min": min(mins) if mins else None, "max": max(maxs) if maxs else None},
+    }

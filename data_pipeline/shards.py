@@ -1,0 +1,136 @@
+"""Preference shards on disk: ArrayRecord files of msgpack-encoded groups, plus manifests.
+
+Layout of a preference folder `OUT/`:
+
+    OUT/config.json                         the full generation config (identical for every process)
+    OUT/manifest-p00000-of-00002.json       one manifest per process: its shards, counts, checksums
+    OUT/groups-p00000-of-00002-s00000.array_record
+    ...
+
+A shard is written to a temporary name and renamed when complete, then recorded in its process's
+manifest (also written atomically); so after any interruption, a file with a final name is whole
+and a manifest never names a missing shard. Records are deterministic bytes (msgpack with fixed
+key order), so the same inputs give byte-identical shards.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import json
+import os
+from typing import Any, Iterable
+
+import msgpack
+import numpy as np
+from array_record.python import array_record_module
+
+from rmjax.errors import DataError
+from rmjax.fileio import atomic_write_json
+
+GROUP_FIELDS = ("actions", "nrmse", "valid", "a_star", "state", "image", "instruction", "episode", "step")
+_ARRAY_FIELDS = {"actions": np.float32, "nrmse": np.float32, "valid": np.bool_, "a_star": np.float32,
+                 "state": np.float32}
+_WRITER_OPTIONS = "group_size:1"  # one record per chunk: random access for the loader's shuffle
+
+
+def encode_group(group: dict[str, Any]) -> bytes:
+    """A group dict (fields `GROUP_FIELDS`) -> bytes. Arrays keep dtype and shape."""
+    out = {}
+    for name in GROUP_FIELDS:
+        value = group[name]
+        if name in _ARRAY_FIELDS:
+            arr = np.ascontiguousarray(value, dtype=_ARRAY_FIELDS[name])
+            out[name] = [list(arr.shape), arr.tobytes()]
+        elif name in ("episode", "step"):
+            out[name] = int(value)
+        else:
+            out[name] = value
+    return msgpack.packb(out, use_bin_type=True)
+
+
+def decode_group(record: bytes) -> dict[str, Any]:
+    """Inverse of `encode_group`; arrays come back read-only."""
+    raw = msgpack.unpackb(record, raw=False)
+    group = {}
+    for name in GROUP_FIELDS:
+        value = raw[name]
+        if name in _ARRAY_FIELDS:
+            shape, data = value
+            group[name] = np.frombuffer(data, dtype=_ARRAY_FIELDS[name]).reshape(shape)
+        else:
+            group[name] = value
+    return group
+
+
+def process_tag(process_index: int, process_count: int) -> str:
+    return f"p{process_index:05d}-of-{process_count:05d}"
+
+
+def shard_name(process_index: int, process_count: int, shard_index: int) -> str:
+    return f"groups-{process_tag(process_index, process_count)}-s{shard_index:05d}.array_record"
+
+
+def manifest_path(out: str, process_index: int, process_count: int) -> str:
+    return os.path.join(out, f"manifest-{process_tag(process_index, process_count)}.json")
+
+
+def file_sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_shard(path: str, records: Iterable[bytes]) -> tuple[int, str]:
+    """Write records to `path` via a temporary name; returns (count, sha256 of the file)."""
+    tmp = f"{path}.tmp"
+    writer = array_record_module.ArrayRecordWriter(tmp, _WRITER_OPTIONS)
+    count = 0
+    try:
+        for rec in records:
+            writer.write(rec)
+            count += 1
+    finally:
+        writer.close()
+    digest = file_sha256(tmp)
+    os.replace(tmp, path)
+    return count, digest
+
+
+def read_records(path: str) -> list[bytes]:
+    reader = array_record_module.ArrayRecordReader(path)
+    try:
+        return reader.read(list(range(reader.num_records())))
+    finally:
+        reader.close()
+
+
+def load_manifest(path: str) -> dict | None:
+    if not os.path.exists(path):
+        return None
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except json.JSONDecodeError as e:
+        raise DataError(f"manifest {path} is not valid JSON: {e}") from e
+
+
+def save_manifest(path: str, manifest: dict) -> None:
+    atomic_write_json(path, manifest)
+
+
+def all_manifests(out: str) -> list[dict]:
+    """Every process manifest under `out`, in process order."""
+    manifests = []
+    for path in sorted(glob.glob(os.path.join(out, "manifest-p*-of-*.json"))):
+        manifest = load_manifest(path)
+        manifest["path"] = path
+        manifests.append(manifest)
+    return manifests
+
+
+def shard_paths(out: str) -> list[str]:
+    """The complete shards recorded in the manifests under `out`, in (process, shard) order."""
+    return [os.path.join(out, s["file"]) for m in all_manifests(out) for s in m["shards"]]

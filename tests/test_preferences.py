@@ -1,0 +1,253 @@
+"""Clustering, groups, sharded resumable generation and the grouped loader."""
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from data_pipeline import preferences, shards
+from data_pipeline.generate import PrefsConfig, generate, summarize_prefs
+from data_pipeline.loader import LoaderConfig, make_loader
+from data_pipeline.rlds_writer import bridge_features, make_episode, write_rlds
+from experiments import cli
+from rmjax.actions import BRIDGE_V2_STATS, normalize
+from rmjax.errors import ConfigError
+from rmjax.samplers import RandomSampler
+
+V = 32000
+
+
+def test_kmeans_recovers_separated_clusters_with_real_samples():
+    rng = np.random.default_rng(0)
+    centers = np.array([[0.02 * i, -0.03 + 0.01 * i, 0.0, 0.0, 0.0, 0.0, float(i % 2)] for i in range(4)])
+    samples = np.concatenate([c + rng.normal(0, 1e-4, size=(16, 7)) * [1, 1, 1, 1, 1, 1, 0] for c in centers])
+    samples = samples[rng.permutation(len(samples))].astype(np.float32)
+    cluster = preferences.make_clusterer(BRIDGE_V2_STATS, k=4)
+    chosen, err, valid = cluster(jax.random.key(1), jnp.asarray(samples[None]), jnp.zeros((1, 7)))
+    chosen = np.asarray(chosen[0])
+    assert valid.all()
+    for a in chosen:  # every representative is one of the samples ...
+        assert np.any(np.all(samples == a, axis=-1))
+    owner = np.argmin(((chosen[:, None] - centers[None]) ** 2).sum(-1), axis=1)
+    assert sorted(owner) == [0, 1, 2, 3]  # ... and each true cluster gives exactly one
+    np.testing.assert_allclose(np.asarray(err[0]), _nrmse(chosen, np.zeros(7)), rtol=1e-5)
+
+
+def _nrmse(a, ref, stats=BRIDGE_V2_STATS):
+    scale = np.concatenate([(stats.q99 - stats.q01)[:6], [1.0]])
+    return np.sqrt((((a - ref) / scale) ** 2).mean(-1))
+
+
+def test_duplicates_never_twice_and_invalid_slots_masked():
+    rng = np.random.default_rng(1)
+    distinct = rng.uniform(-0.01, 0.01, size=(3, 7)).astype(np.float32)
+    samples = distinct[rng.integers(0, 3, size=40)]  # 40 samples, 3 distinct values
+    cluster = preferences.make_clusterer(BRIDGE_V2_STATS, k=8)
+    chosen, err, valid = cluster(jax.random.key(2), jnp.asarray(samples[None]), jnp.zeros((1, 7)))
+    valid = np.asarray(valid[0])
+    assert valid.sum() == 3
+    kept = np.asarray(chosen[0])[valid]
+    assert len({tuple(a) for a in kept}) == 3
+    assert np.all(np.asarray(err[0])[~valid] == 0)
+
+
+def test_comparisons_ties_and_pairs_by_hand():
+    nrmse = np.array([0.3, 0.1, 0.3, 0.2, 0.9], np.float32)
+    valid = np.array([True, True, True, True, False])
+    # 4 valid -> 6 pairs; (0, 2) tie at 0.3 -> 5 comparisons.
+    assert preferences.comparison_counts(nrmse, valid) == (5, 1)
+    win, lose, delta = preferences.pairs(nrmse, valid)
+    got = sorted(zip(win.tolist(), lose.tolist(), np.round(delta, 6).tolist()))
+    assert got == sorted([(1, 0, 0.2), (3, 0, 0.1), (1, 2, 0.2), (1, 3, 0.1), (3, 2, 0.1)])
+
+
+def test_group_record_round_trip_is_deterministic():
+    g = {"actions": np.arange(14, dtype=np.float32).reshape(2, 7), "nrmse": np.array([0.1, 0.2], np.float32),
+         "valid": np.array([True, False]), "a_star": np.zeros(7, np.float32), "state": np.ones(7, np.float32),
+         "image": b"\xff\xd8jpeg", "instruction": "put carrot on plate", "episode": 3, "step": 4}
+    blob = shards.encode_group(g)
+    assert blob == shards.encode_group(dict(g))
+    back = shards.decode_group(blob)
+    for name, value in g.items():
+        np.testing.assert_array_equal(back[name], value)
+
+
+def _prefs_cfg(data_dir, **kw):
+    base = dict(data_dir=data_dir, policy="random", n=16, k=4, seed=3, groups_per_shard=40, batch_size=16,
+                kmeans_iters=5)
+    base.update(kw)
+    return PrefsConfig(**base)
+
+
+def _random(stats):
+    return RandomSampler(stats)
+
+
+def _digests(out):
+    return {os.path.basename(p): hashlib.sha256(open(p, "rb").read()).hexdigest()
+            for p in sorted(shards.shard_paths(out))}
+
+
+@pytest.fixture(scope="module")
+def debug_prefs(bridge_debug_dir, tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("prefs"))
+    generate(_prefs_cfg(bridge_debug_dir), out, 0, _random)
+    return out
+
+
+def test_counts_equal_groups_times_pairs_minus_ties(debug_prefs):
+    summary = summarize_prefs(debug_prefs)
+    assert summary["complete"] and summary["groups"] == 250 and summary["shards"] == 7  # ceil(250 / 40)
+    groups = [shards.decode_group(r) for p in shards.shard_paths(debug_prefs) for r in shards.read_records(p)]
+    assert len(groups) == 250
+    ties = sum(preferences.comparison_counts(g["nrmse"], g["valid"])[1] for g in groups)
+    pairs = sum(int(g["valid"].sum()) * (int(g["valid"].sum()) - 1) // 2 for g in groups)
+    assert summary["comparisons"] == pairs - ties and summary["ties"] == ties
+    assert summary["comparisons"] <= 250 * 6
+    # Labels are NRMSE of real samples to the tuple's own expert action, in the dataset's ranges.
+    from data_pipeline.loader import load_stats
+
+    stats = load_stats(debug_prefs)
+    for g in groups[:20]:
+        v = g["valid"]
+        np.testing.assert_allclose(g["nrmse"][v], _nrmse(g["actions"][v], g["a_star"], stats), rtol=1e-5)
+    assert {(g["episode"], g["step"]) for g in groups} == {(e, s) for e in range(25) for s in range(10)}
+
+
+@pytest.fixture(scope="module")
+def many_tuples(tmp_path_factory):
+    """1,200 tuples (120 episodes x 10 steps): long enough a run to kill in the middle."""
+    rng = np.random.default_rng(7)
+    eps = [make_episode(images={"image_0": rng.integers(0, 255, (10, 8, 8, 3), dtype=np.uint8)},
+                        states=rng.normal(size=(10, 7)), actions=rng.normal(0, 0.01, size=(10, 7)),
+                        instruction=f"task {i % 4}") for i in range(120)]
+    return write_rlds(str(tmp_path_factory.mktemp("many")), {"train": eps}, bridge_features((8, 8)))
+
+
+def test_kill_9_then_resume_is_byte_identical(many_tuples, tmp_path):
+    flags = dict(n=64, k=8, seed=11, groups_per_shard=16, batch_size=16, kmeans_iters=10)
+    reference = str(tmp_path / "reference")
+    generate(_prefs_cfg(many_tuples, **flags), reference, 0, _random)
+    out = str(tmp_path / "killed")
+    cmd = [os.path.join(os.path.dirname(sys.executable), "rmjax"), "prefs", "generate", "--data-dir", many_tuples,
+           "--policy", "random", "--out", out, "--no-progress"]
+    for name, value in flags.items():
+        cmd += [f"--{name.replace('_', '-')}", str(value)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    manifest = shards.manifest_path(out, 0, 1)
+    deadline = time.time() + 180
+    while time.time() < deadline and proc.poll() is None:
+        m = shards.load_manifest(manifest) if os.path.exists(manifest) else None
+        if m and len(m["shards"]) >= 3:
+            break
+        time.sleep(0.01)
+    assert proc.poll() is None, f"generation ended before it could be killed: {proc.stderr.read()}"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial = shards.load_manifest(manifest)
+    assert not partial["complete"] and 3 <= len(partial["shards"]) < 75
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert len(_digests(out)) == 75
+    assert _digests(out) == _digests(reference)
+    assert summarize_prefs(out) == summarize_prefs(reference)
+    assert not [f for f in os.listdir(out) if f.endswith(".tmp")]
+
+
+def test_two_processes_cover_every_tuple_once(bridge_debug_dir, tmp_path):
+    out = str(tmp_path / "two")
+    cfg = _prefs_cfg(bridge_debug_dir, num_processes=2)
+    for p in (0, 1):
+        generate(cfg, out, p, _random)
+    summary = summarize_prefs(out)
+    assert summary["complete"] and summary["processes"] == 2 and summary["groups"] == 250
+    seen = [(g["episode"], g["step"]) for p in shards.shard_paths(out)
+            for g in map(shards.decode_group, shards.read_records(p))]
+    assert sorted(seen) == sorted({(e, s) for e in range(25) for s in range(10)})
+
+
+def test_loader_every_group_once_per_epoch_across_two_processes(debug_prefs):
+    seen = []
+    for p in (0, 1):
+        cfg = LoaderConfig(debug_prefs, groups_per_batch=8, image_size=(16, 16), seed=5, drop_remainder=False,
+                           process_index=p, process_count=2)
+        for batch in make_loader(cfg):
+            assert batch["image"].shape[1:] == (16, 16, 3) and batch["action_tokens"].shape[1:] == (4, 7)
+            assert batch["action_tokens"].min() >= V - 256 and batch["action_tokens"].max() <= V - 1
+            seen += list(zip(batch["episode"].tolist(), batch["step"].tolist()))
+    assert len(seen) == 250 and len(set(seen)) == 250
+
+
+def test_loader_resumes_at_the_exact_next_batch(debug_prefs):
+    cfg = LoaderConfig(debug_prefs, groups_per_batch=4, image_size=(8, 8), seed=1, num_epochs=None,
+                       process_index=0, process_count=1)
+    it = iter(make_loader(cfg))
+    for _ in range(3):
+        next(it)
+    state = it.get_state()
+    expected = [next(it) for _ in range(2)]
+    resumed = iter(make_loader(cfg))
+    resumed.set_state(state)
+    for want in expected:
+        got = next(resumed)
+        for key in want:
+            np.testing.assert_array_equal(got[key], want[key])
+
+
+def test_loader_tokens_match_the_action_vocabulary(debug_prefs):
+    from rmjax.actions import encode
+    from data_pipeline.loader import load_stats
+
+    batch = next(iter(make_loader(LoaderConfig(debug_prefs, groups_per_batch=2, image_size=(8, 8),
+                                               process_index=0, process_count=1))))
+    np.testing.assert_array_equal(batch["action_tokens"], encode(batch["actions"], V, load_stats(debug_prefs)))
+
+
+# ---- bad input -------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("flags, message", [(["--k", "1"], "k must be at least 2"),
+                                            (["--k", "20", "--n", "16"], "cannot exceed n")])
+def test_bad_k_is_exit_2(bridge_debug_dir, tmp_path, capsys, flags, message):
+    out = tmp_path / "o"
+    args = ["prefs", "generate", "--data-dir", bridge_debug_dir, "--policy", "random", "--out", str(out)] + flags
+    assert cli.main(args) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()  # nothing written
+
+
+def test_mismatched_config_in_existing_out_is_exit_2_and_changes_nothing(bridge_debug_dir, debug_prefs, capsys):
+    before = {f: os.path.getmtime(os.path.join(debug_prefs, f)) for f in os.listdir(debug_prefs)}
+    args = ["prefs", "generate", "--data-dir", bridge_debug_dir, "--policy", "random", "--n", "16", "--k", "5",
+            "--seed", "3", "--groups-per-shard", "40", "--batch-size", "16", "--kmeans-iters", "5",
+            "--out", debug_prefs]
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert "another config" in err and "k: 4 there vs 5 now" in err
+    assert {f: os.path.getmtime(os.path.join(debug_prefs, f)) for f in os.listdir(debug_prefs)} == before
+
+
+def test_split_without_valid_episodes_is_exit_2(tmp_path, capsys):
+    # tfds cannot write a split of zero episodes, so "empty" here is one whose only episode is skipped.
+    bad = np.zeros((2, 7))
+    bad[0, 0] = np.nan
+    ep = make_episode(images={"image_0": np.zeros((2, 16, 16, 3), np.uint8)}, states=np.zeros((2, 7)), actions=bad,
+                      instruction="x")
+    data = write_rlds(str(tmp_path / "d"), {"train": [ep]}, bridge_features((16, 16)))
+    assert cli.main(["prefs", "generate", "--data-dir", data, "--policy", "random", "--on-bad", "skip",
+                     "--out", str(tmp_path / "o")]) == 2
+    assert "no valid episodes" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_missing_policy_run_is_exit_2(bridge_debug_dir, tmp_path, capsys):
+    assert cli.main(["prefs", "generate", "--data-dir", bridge_debug_dir, "--policy", str(tmp_path / "none"),
+                     "--out", str(tmp_path / "o")]) == 2
+    assert "rmjax: error:" in capsys.readouterr().err
