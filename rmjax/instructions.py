@@ -16,7 +16,9 @@ DEFAULT_MAX_LEN = 64
 
 
 def encode_instructions(texts: Sequence[str], max_len: int = DEFAULT_MAX_LEN) -> np.ndarray:
-    """Instructions -> int32 `[B, max_len]`: byte + 1 per position, cut at `max_len`, 0-padded."""
+    """Instructions -> int32 `[B, max_len]`: byte + 1 per position, cut at `max_len`, 0-padded.
+
+    Text is stripped and lower-cased first: Bridge's instructions vary in case for the same task."""
     out = np.zeros((len(texts), max_len), dtype=np.int32)
     for i, text in enumerate(texts):
         raw = np.frombuffer(text.strip().lower().encode("utf-8")[:max_len], dtype=np.uint8)
