@@ -1,0 +1,387 @@
+"""Sharded training of a reward model over any iterator of grouped batches.
+
+One pure step function, jitted with explicit in/out shardings and donated state:
+
+    state, metrics = train_step(state, batch)     # state = nnx.state((model, optimizer))
+
+on a `(data, fsdp, tensor)` mesh (`rmjax.sharding`), with parameters placed by their logical axes.
+Around it, `fit` keeps a run directory that survives anything: the resolved config is checked on
+every start (a different one is an error), orbax checkpoints hold the model, optimizer, step and
+the loader's iterator state, so a re-run after `kill -9` resumes at the exact next batch and
+reaches the same parameters; SIGTERM saves and exits cleanly; a non-finite loss stops the run
+before anything is saved from it; a checkpoint that cannot be restored is reported and the one
+before it is used. Metrics go to `metrics.jsonl` and TensorBoard event files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import signal
+import sys
+import time
+from typing import Any, Callable, Iterator, Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from flax import nnx
+from tqdm import tqdm
+
+from rmjax import config as config_lib
+from rmjax.errors import ConfigError, UserError
+from rmjax.fileio import atomic_write_text
+from rmjax.losses import grouped_margin_bradley_terry, rmse_regression
+from rmjax.sharding import batch_sharding, make_mesh, state_shardings
+
+LOSSES = ("bt", "regression")
+
+
+@dataclasses.dataclass(frozen=True)
+class MeshConfig:
+    """Mesh axis sizes; `data = -1` takes every device the other two leave."""
+
+    data: int = -1
+    fsdp: int = 1
+    tensor: int = 1
+
+    def sizes(self, num_devices: int) -> tuple[int, int, int]:
+        if self.fsdp < 1 or self.tensor < 1 or num_devices % (self.fsdp * self.tensor):
+            raise ConfigError(f"mesh fsdp={self.fsdp} x tensor={self.tensor} does not divide {num_devices} devices")
+        data = num_devices // (self.fsdp * self.tensor) if self.data == -1 else self.data
+        return data, self.fsdp, self.tensor
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    """Adam with the paper's defaults: lr 2e-5, constant after 3% linear warm-up, clip 0.3, no decay."""
+
+    lr: float = 2e-5
+    warmup_frac: float = 0.03
+    weight_decay: float = 0.0
+    grad_clip: float = 0.3
+    b1: float = 0.9
+    b2: float = 0.999
+    eps: float = 1e-8
+
+    def __post_init__(self):
+        if self.lr <= 0 or not 0 <= self.warmup_frac < 1 or self.grad_clip <= 0:
+            raise ConfigError(f"optim: need lr > 0, 0 <= warmup_frac < 1, grad_clip > 0; got {self}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 1000
+    groups_per_batch: int = 8
+    loss: str = "bt"  # margin Bradley-Terry, or the RMSE-regression ablation
+    alpha: float = 0.1  # BT margin weight
+    seed: int = 0
+    log_every: int = 10
+    eval_every: int = 100
+    eval_batches: int = 0  # 0: the whole held-out set
+    checkpoint_every: int = 100
+    keep_checkpoints: int = 3
+    async_checkpoints: bool = True
+    mesh: MeshConfig = MeshConfig()
+    optim: OptimConfig = OptimConfig()
+
+    def __post_init__(self):
+        if self.loss not in LOSSES:
+            raise ConfigError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        for name in ("steps", "groups_per_batch", "log_every", "eval_every", "checkpoint_every", "keep_checkpoints"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.alpha < 0:
+            raise ConfigError(f"alpha must be >= 0, got {self.alpha}")
+
+
+def lr_schedule(cfg: TrainConfig) -> optax.Schedule:
+    """Linear warm-up over `warmup_frac` of the steps, then constant."""
+    warmup = max(1, int(round(cfg.optim.warmup_frac * cfg.steps)))
+    return optax.join_schedules([optax.linear_schedule(0.0, cfg.optim.lr, warmup),
+                                 optax.constant_schedule(cfg.optim.lr)], [warmup])
+
+
+def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(cfg.optim.grad_clip),
+                       optax.adamw(lr_schedule(cfg), b1=cfg.optim.b1, b2=cfg.optim.b2, eps=cfg.optim.eps,
+                                   weight_decay=cfg.optim.weight_decay))
+
+
+def group_loss(cfg: TrainConfig, rewards: jax.Array, batch: dict):
+    """Loss and metrics of rewards `[G, K]` against the batch's `nrmse`/`valid` `[G, K]`."""
+    if cfg.loss == "bt":
+        return grouped_margin_bradley_terry(rewards, batch["nrmse"], batch["valid"], cfg.alpha)
+    return rmse_regression(rewards, batch["nrmse"], batch["valid"])
+
+
+class StatefulBatches(Protocol):
+    """A batch iterator whose position can be saved and restored (grain's DataLoader iterator)."""
+
+    def __next__(self) -> dict: ...
+    def get_state(self) -> bytes: ...
+    def set_state(self, state: bytes) -> None: ...
+
+
+@dataclasses.dataclass
+class Task:
+    """What `fit` needs to know about the model, kept apart from the loop itself."""
+
+    build_model: Callable[[nnx.Rngs], nnx.Module]  # fresh model from a seed
+    forward: Callable[[nnx.Module, dict], jax.Array]  # (model, device batch) -> rewards [G, K]
+    prepare: Callable[[dict], dict]  # host numpy batch -> arrays the forward takes (same leading G)
+    trainable: Any = nnx.Param  # nnx filter of what the optimizer updates (LoRA params only, say)
+    flops_per_group: float | None = None  # forward+backward FLOPs of one group, for MFU
+
+
+class NonFiniteLoss(UserError):
+    pass
+
+
+def _write_json_line(path: str, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+class _TensorBoard:
+    """Scalars to TensorBoard event files, without TensorFlow."""
+
+    def __init__(self, folder: str):
+        from tensorboard.compat.proto import event_pb2, summary_pb2
+        from tensorboard.summary.writer.event_file_writer import EventFileWriter
+
+        self._event, self._summary = event_pb2, summary_pb2
+        self.writer = EventFileWriter(folder)
+
+    def scalars(self, step: int, values: dict[str, float]) -> None:
+        summary = self._summary.Summary(value=[self._summary.Summary.Value(tag=k, simple_value=float(v))
+                                               for k, v in values.items()])
+        self.writer.add_event(self._event.Event(wall_time=time.time(), step=step, summary=summary))
+
+    def close(self):
+        self.writer.close()
+
+
+class Run:
+    """The run directory: resolved config, checkpoints, metrics."""
+
+    def __init__(self, run_dir: str, resolved: dict, cfg: TrainConfig):
+        self.dir = os.path.abspath(run_dir)
+        resolved = json.loads(json.dumps(resolved))  # tuples become lists, as they are stored
+        path = os.path.join(self.dir, "config.json")
+        if os.path.exists(path):
+            with open(path) as f:
+                existing = json.load(f)
+            if existing != resolved:
+                diff = _diff(existing, resolved)
+                raise ConfigError(f"run {run_dir} was started with another config ({diff}); use a new --run "
+                                  f"or the same flags to resume")
+        os.makedirs(self.dir, exist_ok=True)
+        atomic_write_text(path, json.dumps(resolved, indent=2, sort_keys=True) + "\n")
+        options = ocp.CheckpointManagerOptions(max_to_keep=cfg.keep_checkpoints,
+                                               enable_async_checkpointing=cfg.async_checkpoints)
+        self.manager = ocp.CheckpointManager(os.path.join(self.dir, "checkpoints"), options=options)
+        self.metrics = os.path.join(self.dir, "metrics.jsonl")
+
+    def save(self, step: int, state, loader_state: bytes | None, meta: dict) -> None:
+        items = {"state": ocp.args.StandardSave(state), "meta": ocp.args.JsonSave(meta)}
+        if loader_state is not None:
+            items["loader"] = ocp.args.JsonSave({"state": loader_state.decode()})
+        self.manager.save(step, args=ocp.args.Composite(**items), force=True)
+
+    def restore_latest(self, abstract_state) -> tuple[int, Any, bytes | None, dict] | None:
+        """The newest checkpoint that restores; unreadable ones are reported and skipped."""
+        for step in sorted(self.manager.all_steps(), reverse=True):
+            try:
+                items = {"state": ocp.args.StandardRestore(abstract_state), "meta": ocp.args.JsonRestore()}
+                restored = self.manager.restore(step, args=ocp.args.Composite(**items))
+                try:
+                    loader = self.manager.restore(step, args=ocp.args.Composite(loader=ocp.args.JsonRestore()))
+                    loader_state = loader["loader"]["state"].encode()
+                except Exception:  # runs without a stateful loader save none
+                    loader_state = None
+                return step, restored["state"], loader_state, restored["meta"]
+            except Exception as e:  # orbax raises many types for damaged files
+                # Moved aside, not deleted: a person may want to look at it; and out of the way of
+                # the step number, which training will reach and save again.
+                aside = os.path.join(self.dir, "unreadable_checkpoints", f"{step}-{int(time.time())}")
+                os.makedirs(os.path.dirname(aside), exist_ok=True)
+                os.replace(os.path.join(self.dir, "checkpoints", str(step)), aside)
+                self.manager.reload()
+                print(f"rmjax: warning: checkpoint {step} in {self.dir} cannot be restored ({type(e).__name__}: "
+                      f"{str(e).splitlines()[0][:200]}); moved to {aside}, trying the one before", file=sys.stderr)
+        return None
+
+    def close(self):
+        self.manager.wait_until_finished()
+        self.manager.close()
+
+
+def _diff(a: dict, b: dict, prefix: str = "") -> str:
+    out = []
+    for k in sorted(set(a) | set(b)):
+        x, y = a.get(k), b.get(k)
+        if isinstance(x, dict) and isinstance(y, dict):
+            inner = _diff(x, y, f"{prefix}{k}.")
+            if inner:
+                out.append(inner)
+        elif x != y:
+            out.append(f"{prefix}{k}: {x!r} there vs {y!r} now")
+    return ", ".join(out)
+
+
+def build_state(task: Task, cfg: TrainConfig, mesh) -> tuple[Any, Any, Any]:
+    """(graphdef, sharded state, state shardings) of a fresh model + optimizer, built on the mesh."""
+    tx = make_optimizer(cfg)
+
+    def init():
+        with nnx.use_eager_sharding(False):
+            model = task.build_model(nnx.Rngs(cfg.seed))
+            optimizer = nnx.Optimizer(model, tx, wrt=task.trainable)
+        return nnx.state((model, optimizer))
+
+    with nnx.use_eager_sharding(False):
+        abstract = nnx.eval_shape(lambda: (lambda m: (m, nnx.Optimizer(m, tx, wrt=task.trainable)))(
+            task.build_model(nnx.Rngs(cfg.seed))))
+    graphdef, abstract_state = nnx.split(abstract)
+    shardings = state_shardings(abstract_state, mesh)
+    state = jax.jit(init, out_shardings=shardings)()
+    return graphdef, state, shardings
+
+
+def make_train_step(task: Task, cfg: TrainConfig, graphdef, shardings, mesh, batch_example: dict):
+    batch_sh = {k: batch_sharding(mesh, np.ndim(v)) for k, v in batch_example.items()}
+
+    def train_step(state, batch):
+        model, optimizer = nnx.merge(graphdef, state)
+
+        def loss_fn(m):
+            rewards = task.forward(m, batch)
+            return group_loss(cfg, rewards.astype(jnp.float32), batch)
+
+        grad_fn = nnx.value_and_grad(loss_fn, argnums=nnx.DiffState(0, task.trainable), has_aux=True)
+        (loss, metrics), grads = grad_fn(model)
+        optimizer.update(model, grads)
+        metrics = dict(metrics, loss=loss, grad_norm=optax.global_norm(grads))
+        return nnx.state((model, optimizer)), metrics
+
+    return jax.jit(train_step, in_shardings=(shardings, batch_sh), out_shardings=(shardings, None),
+                   donate_argnums=(0,)), batch_sh
+
+
+def make_eval_step(task: Task, cfg: TrainConfig, graphdef, shardings, batch_sh):
+    def eval_step(state, batch):
+        model, _ = nnx.merge(graphdef, state)
+        _, metrics = group_loss(cfg, task.forward(model, batch).astype(jnp.float32), batch)
+        return metrics
+
+    return jax.jit(eval_step, in_shardings=(shardings, batch_sh))
+
+
+def evaluate(eval_step, state, batches: Iterator[dict], prepare, batch_sh, limit: int) -> dict:
+    """Pair-weighted held-out pairwise accuracy over up to `limit` batches (0: all)."""
+    pairs = correct = 0.0
+    for i, batch in enumerate(batches):
+        if limit and i >= limit:
+            break
+        m = jax.device_get(eval_step(state, _to_device(prepare(batch), batch_sh)))
+        pairs += float(m["pairs"])
+        correct += float(m["pairwise_accuracy"]) * float(m["pairs"])
+    return {"eval_pairwise_accuracy": correct / pairs if pairs else float("nan"), "eval_pairs": pairs}
+
+
+def _to_device(batch: dict, shardings: dict) -> dict:
+    return {k: jax.device_put(np.asarray(v), shardings[k]) for k, v in batch.items()}
+
+
+def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
+        make_batches: Callable[[], StatefulBatches], make_eval_batches: Callable[[], Iterator[dict]] | None = None,
+        progress: bool = True, devices=None) -> dict:
+    """Train for `cfg.steps` steps in `run_dir`, resuming from its latest checkpoint.
+
+    `make_batches()` returns a fresh stateful iterator of host batches (dict of numpy arrays with
+    a leading group dim G); `make_eval_batches()` a fresh iterator over held-out batches.
+    Returns the last logged metrics.
+    """
+    devices = list(jax.devices() if devices is None else devices)
+    mesh = make_mesh(*cfg.mesh.sizes(len(devices)), devices=devices)
+    if cfg.groups_per_batch % (mesh.shape["data"] * mesh.shape["fsdp"]):
+        raise ConfigError(f"groups_per_batch {cfg.groups_per_batch} must divide over data x fsdp = "
+                          f"{mesh.shape['data'] * mesh.shape['fsdp']} devices")
+    run = Run(run_dir, resolved_config, cfg)
+    graphdef, state, shardings = build_state(task, cfg, mesh)
+    batches = make_batches()
+    start = 0
+    restored = run.restore_latest(state)
+    if restored is not None:
+        start, state, loader_state, _ = restored
+        if loader_state is not None:
+            batches.set_state(loader_state)
+    first = task.prepare(next(batches))
+    train_step, batch_sh = make_train_step(task, cfg, graphdef, shardings, mesh, first)
+    eval_step = make_eval_step(task, cfg, graphdef, shardings, batch_sh) if make_eval_batches else None
+
+    stop = {"signal": None}
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: stop.update(signal=signum))
+    tb = _TensorBoard(os.path.join(run.dir, "tensorboard"))
+    bar = tqdm(total=cfg.steps, initial=start, unit="step", file=sys.stderr, disable=not progress, desc="train")
+    schedule = lr_schedule(cfg)
+    last: dict = {}
+    batch = first
+    t_log, groups_since = time.perf_counter(), 0
+    try:
+        for step in range(start, cfg.steps):
+            state, metrics = train_step(state, _to_device(batch, batch_sh))
+            groups_since += cfg.groups_per_batch
+            done = step + 1
+            # While the device runs step n: note the loader's position (batch n + 1 comes next, which
+            # is what a checkpoint after step n must store) and prepare that batch on the host.
+            loader_state = batches.get_state()
+            if done < cfg.steps:
+                batch = task.prepare(next(batches))
+            metrics = jax.device_get(metrics)
+            if not math.isfinite(float(metrics["loss"])):
+                kept = run.manager.latest_step()
+                raise NonFiniteLoss(f"non-finite loss ({metrics['loss']}) at step {done}; stopped without saving "
+                                    f"it, last good checkpoint: {kept if kept is not None else 'none'}")
+            bar.update(1)
+            if done % cfg.log_every == 0 or done == cfg.steps:
+                dt = time.perf_counter() - t_log
+                record = {"step": done, "loss": float(metrics["loss"]),
+                          "pairwise_accuracy": float(metrics["pairwise_accuracy"]),
+                          "pairs": int(metrics["pairs"]), "grad_norm": float(metrics["grad_norm"]),
+                          "lr": float(schedule(done)), "groups_per_s": groups_since / dt,
+                          "comparisons_per_s": float(metrics["pairs"]) * (groups_since / cfg.groups_per_batch) / dt}
+                if task.flops_per_group:
+                    record["model_tflops_per_s"] = task.flops_per_group * groups_since / dt / 1e12
+                if eval_step is not None and (done % cfg.eval_every == 0 or done == cfg.steps):
+                    record.update(evaluate(eval_step, state, make_eval_batches(), task.prepare, batch_sh,
+                                           cfg.eval_batches))
+                _write_json_line(run.metrics, record)
+                tb.scalars(done, {k: v for k, v in record.items() if k != "step"})
+                bar.set_postfix(loss=f"{record['loss']:.4f}", acc=f"{record['pairwise_accuracy']:.3f}")
+                last = record
+                t_log, groups_since = time.perf_counter(), 0
+            if done % cfg.checkpoint_every == 0 or done == cfg.steps or stop["signal"]:
+                run.save(done, state, loader_state, {"step": done})
+            if stop["signal"]:
+                print(f"rmjax: SIGTERM: saved checkpoint {done} in {run.dir}; rerun the same command to resume",
+                      file=sys.stderr)
+                break
+    finally:
+        bar.close()
+        tb.close()
+        run.close()
+        signal.signal(signal.SIGTERM, previous)
+    return last
+
+
+def resolved(train_cfg: TrainConfig, **others) -> dict:
+    """The JSON-able resolved config of a run: the train config and any other config trees."""
+    out = {"train": config_lib.to_dict(train_cfg)}
+    out.update({k: (config_lib.to_dict(v) if dataclasses.is_dataclass(v) else v) for k, v in others.items()})
+    return out

@@ -1,0 +1,153 @@
+"""The training loop's guarantees: exact resume after kill -9, SIGTERM, NaN, corrupt checkpoints,
+config mismatch, and sharded == unsharded on 8 simulated devices."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+from flax import nnx
+from jax.sharding import PartitionSpec as P
+
+import toy_reward
+from data_pipeline.generate import PrefsConfig, generate
+from data_pipeline.loader import LoaderConfig, make_loader
+from rmjax.samplers import RandomSampler
+from rmjax.sharding import make_mesh
+from rmjax.train import MeshConfig, TrainConfig, build_state, make_train_step
+
+DRIVER = os.path.join(os.path.dirname(__file__), "toy_train_run.py")
+
+
+@pytest.fixture(scope="module")
+def prefs(bridge_debug_dir, tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("toyprefs"))
+    generate(PrefsConfig(data_dir=bridge_debug_dir, policy="random", n=16, k=4, seed=3, groups_per_shard=64,
+                         batch_size=16, kmeans_iters=5), out, 0, RandomSampler)
+    return out
+
+
+def run(prefs, run_dir, steps, *extra, check=True):
+    proc = subprocess.run([sys.executable, DRIVER, prefs, run_dir, str(steps), *extra], capture_output=True, text=True)
+    if check:
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    return proc
+
+
+def final_params(run_dir, step):
+    return ocp.StandardCheckpointer().restore(os.path.join(run_dir, "checkpoints", str(step), "state"))
+
+
+def assert_trees_equal(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(la) == len(lb) and la
+    for x, y in zip(la, lb):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def steps_saved(run_dir):
+    folder = os.path.join(run_dir, "checkpoints")
+    return sorted(int(d) for d in os.listdir(folder) if d.isdigit()) if os.path.isdir(folder) else []
+
+
+@pytest.fixture(scope="module")
+def reference(prefs, tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("ref") / "run")
+    run(prefs, out, 12)
+    return out
+
+
+def test_kill_9_resume_reaches_the_same_parameters(prefs, reference, tmp_path):
+    out = str(tmp_path / "run")
+    proc = subprocess.Popen([sys.executable, DRIVER, prefs, out, "12", "--sleep", "0.15"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None and not [s for s in steps_saved(out) if s >= 4]:
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.stderr.read()
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert 4 <= max(steps_saved(out)) < 12
+    run(prefs, out, 12)
+    assert_trees_equal(final_params(out, 12), final_params(reference, 12))
+    lines = open(os.path.join(out, "metrics.jsonl")).read().splitlines()
+    assert lines and '"step": 12' in lines[-1]
+
+
+def test_sigterm_saves_and_exits_zero_then_resumes(prefs, tmp_path):
+    out = str(tmp_path / "run")
+    proc = subprocess.Popen([sys.executable, DRIVER, prefs, out, "40", "--sleep", "0.15"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None and not steps_saved(out):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0 and "SIGTERM" in err
+    stopped = max(steps_saved(out))
+    assert 2 <= stopped < 40
+    run(prefs, out, 40)
+    assert max(steps_saved(out)) == 40
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(prefs, tmp_path):
+    out = str(tmp_path / "run")
+    proc = run(prefs, out, 12, "--nan-at", "5", check=False)
+    assert proc.returncode == 2
+    assert "non-finite loss" in proc.stderr and "at step 5" in proc.stderr and "last good checkpoint: 4" in proc.stderr
+    assert steps_saved(out) == [2, 4]
+    assert jax.tree.leaves(final_params(out, 4))
+
+
+def test_corrupt_checkpoint_is_reported_and_the_previous_used(prefs, reference, tmp_path):
+    out = str(tmp_path / "run")
+    shutil.copytree(reference, out)
+    for root, _, files in os.walk(os.path.join(out, "checkpoints", "12", "state")):
+        for name in files:
+            with open(os.path.join(root, name), "r+b") as f:
+                f.truncate(7)
+    # Asking for the same 12 steps: 12 cannot be read, so training resumes from 10 and redoes 11-12.
+    proc = run(prefs, out, 12)
+    assert "checkpoint 12" in proc.stderr and "cannot be restored" in proc.stderr
+    assert_trees_equal(final_params(out, 12), final_params(reference, 12))
+
+
+def test_other_config_in_existing_run_is_exit_2(prefs, reference):
+    proc = run(prefs, reference, 12, "--set", "alpha=0.5", check=False)
+    assert proc.returncode == 2 and "another config" in proc.stderr and "alpha: 0.1 there vs 0.5 now" in proc.stderr
+
+
+def _one_step(prefs, devices, mesh_cfg):
+    cfg = TrainConfig(steps=10, groups_per_batch=8, mesh=mesh_cfg)
+    mesh = make_mesh(*mesh_cfg.sizes(len(devices)), devices=devices)
+    task = toy_reward.task()
+    graphdef, state, shardings = build_state(task, cfg, mesh)
+    loader = LoaderConfig(prefs, groups_per_batch=8, image_size=(8, 8), vocab_size=toy_reward.V, seed=1,
+                          shuffle=False, process_index=0, process_count=1)
+    batch = task.prepare(next(iter(make_loader(loader))))
+    step, batch_sh = make_train_step(task, cfg, graphdef, shardings, mesh, batch)
+    new_state, metrics = step(state, {k: jax.device_put(v, batch_sh[k]) for k, v in batch.items()})
+    return new_state, jax.device_get(metrics)
+
+
+def test_sharded_step_equals_one_device(prefs):
+    assert len(jax.devices()) == 8, "tests/conftest.py sets 8 simulated CPU devices"
+    one_state, one = _one_step(prefs, jax.devices()[:1], MeshConfig(data=1, fsdp=1, tensor=1))
+    many_state, many = _one_step(prefs, jax.devices(), MeshConfig(data=2, fsdp=2, tensor=2))
+    for key in ("loss", "grad_norm", "pairwise_accuracy"):
+        np.testing.assert_allclose(many[key], one[key], rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(nnx.to_pure_dict(many_state)), jax.tree.leaves(nnx.to_pure_dict(one_state))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    # Each parameter sits where its logical axes say (rules: vocab->tensor, embed->fsdp, mlp->tensor).
+    model_state = many_state[0]
+    expect = {("embed", "embedding"): P("tensor", "fsdp"), ("image", "kernel"): P(None, "fsdp"),
+              ("up", "kernel"): P("fsdp", "tensor"), ("down", "kernel"): P("tensor", "fsdp"),
+              ("head", "kernel"): P("fsdp", None)}
+    for (module, name), spec in expect.items():
+        assert model_state[module][name].value.sharding.spec == spec, (module, name)

@@ -1,0 +1,57 @@
+"""Runs `rmjax.train.fit` on the toy reward model, as its own process (for kill/signal tests).
+
+    python tests/toy_train_run.py PREFS RUN STEPS [--nan-at N] [--sleep S] [--set key=value ...]
+"""
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+from data_pipeline.loader import LoaderConfig, make_loader  # noqa: E402
+from rmjax import config as config_lib  # noqa: E402
+from rmjax.errors import EXIT_USER_ERROR, UserError  # noqa: E402
+from rmjax.train import TrainConfig, fit, resolved  # noqa: E402
+import toy_reward  # noqa: E402
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("prefs")
+    p.add_argument("run")
+    p.add_argument("steps", type=int)
+    p.add_argument("--nan-at", type=int, default=0, help="poison the labels of this batch (1-based)")
+    p.add_argument("--sleep", type=float, default=0.0, help="seconds per batch, to give a signal time to land")
+    p.add_argument("--set", action="append", default=[])
+    args = p.parse_args()
+    cfg = config_lib.apply_overrides(TrainConfig(steps=args.steps, groups_per_batch=8, checkpoint_every=2,
+                                                 log_every=1, async_checkpoints=True,
+                                                 optim=config_lib.from_dict(type(TrainConfig().optim), {"lr": 1e-2})),
+                                     args.set)
+    task = toy_reward.task()
+    base_prepare, count = task.prepare, {"n": 0}
+
+    def prepare(batch):
+        count["n"] += 1
+        if args.sleep:
+            time.sleep(args.sleep)
+        out = base_prepare(batch)
+        if count["n"] == args.nan_at:
+            out["nrmse"] = out["nrmse"] * float("nan")
+        return out
+
+    task.prepare = prepare
+    loader = LoaderConfig(args.prefs, groups_per_batch=8, image_size=(8, 8), vocab_size=toy_reward.V, seed=1,
+                          num_epochs=None, process_index=0, process_count=1)
+    try:
+        fit(task, cfg, args.run, resolved(cfg, loader=loader), lambda: iter(make_loader(loader)), progress=False)
+    except UserError as e:
+        print(f"rmjax: error: {e}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
