@@ -295,7 +295,8 @@ def evaluate(eval_step, state, batches: Iterator[dict], prepare, batch_sh, limit
 
 
 def _to_device(batch: dict, shardings: dict) -> dict:
-    return {k: jax.device_put(np.asarray(v), shardings[k]) for k, v in batch.items()}
+    """This process's slice of the global batch -> global arrays (the whole batch on one process)."""
+    return {k: jax.make_array_from_process_local_data(shardings[k], np.asarray(v)) for k, v in batch.items()}
 
 
 def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
@@ -309,7 +310,8 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
     """
     devices = list(jax.devices() if devices is None else devices)
     mesh = make_mesh(*cfg.mesh.sizes(len(devices)), devices=devices)
-    if cfg.groups_per_batch % (mesh.shape["data"] * mesh.shape["fsdp"]):
+    # groups_per_batch is global; each process's loader yields groups_per_batch / process_count.
+    if cfg.groups_per_batch % (mesh.shape["data"] * mesh.shape["fsdp"]) or cfg.groups_per_batch % jax.process_count():
         raise ConfigError(f"groups_per_batch {cfg.groups_per_batch} must divide over data x fsdp = "
                           f"{mesh.shape['data'] * mesh.shape['fsdp']} devices")
     run = Run(run_dir, resolved_config, cfg)
