@@ -37,7 +37,6 @@ from data_pipeline.rlds import ReaderConfig, StepTuple, iter_tuples, open_builde
 from data_pipeline.stats import load_or_compute_stats
 
 SAMPLER_CHOICES = ("policy", "gaussian", "random")
-STATS_FILE = "stats.json"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -210,7 +209,7 @@ def generate(cfg: PrefsConfig, out: str, process_index: int, make_sampler: Calla
     if not resuming:
         atomic_write_json(os.path.join(out, "config.json"), cfg.to_dict())
     # The loader tokenizes actions with the dataset's statistics; it reads them from here.
-    atomic_write_json(os.path.join(out, STATS_FILE), stats.to_dict())
+    atomic_write_json(os.path.join(out, shards.STATS_FILE), stats.to_dict())
     mpath = shards.manifest_path(out, process_index, cfg.num_processes)
     manifest = shards.load_manifest(mpath) or {"process_index": process_index, "num_processes": cfg.num_processes,
                                                "shards": [], "complete": False}

@@ -72,11 +72,9 @@ class ParseGroup(grain.transforms.Map):
 
 
 def load_stats(prefs_dir: str) -> ActionStats:
-    from data_pipeline.generate import STATS_FILE
-
-    path = os.path.join(prefs_dir, STATS_FILE)
+    path = os.path.join(prefs_dir, shards.STATS_FILE)
     if not os.path.exists(path):
-        raise ConfigError(f"{prefs_dir!r} has no {STATS_FILE}; is it a folder written by 'rmjax prefs generate'?")
+        raise ConfigError(f"{prefs_dir!r} has no {shards.STATS_FILE}; is it a folder written by 'rmjax prefs generate'?")
     with open(path) as f:
         return ActionStats.from_dict(json.load(f))
 

@@ -3,6 +3,7 @@
 Layout of a preference folder `OUT/`:
 
     OUT/config.json                         the full generation config (identical for every process)
+    OUT/stats.json                          the dataset's action statistics
     OUT/manifest-p00000-of-00002.json       one manifest per process: its shards, counts, checksums
     OUT/groups-p00000-of-00002-s00000.array_record
     ...
@@ -28,6 +29,7 @@ from array_record.python import array_record_module
 from rmjax.errors import DataError
 from rmjax.fileio import atomic_write_json
 
+STATS_FILE = "stats.json"  # the dataset's action statistics, for tokenizing actions without the dataset
 GROUP_FIELDS = ("actions", "nrmse", "valid", "a_star", "state", "image", "instruction", "episode", "step")
 _ARRAY_FIELDS = {"actions": np.float32, "nrmse": np.float32, "valid": np.bool_, "a_star": np.float32,
                  "state": np.float32}

@@ -25,9 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from data_pipeline.generate import PrefsConfig, generate, summarize_prefs
 from data_pipeline.preferences import comparison_counts, make_clusterer
-from data_pipeline.rlds_writer import bridge_features, make_episode, write_rlds
 from rmjax.actions import BRIDGE_V2_STATS
 from rmjax.instructions import encode_instructions
 from rmjax.samplers import GaussianSampler, RandomSampler
@@ -68,6 +66,8 @@ def device_throughput(sampler, n, k, batch, image_size, iters=10) -> dict:
 
 
 def synthetic(folder, episodes, steps, size) -> str:
+    from data_pipeline.rlds_writer import bridge_features, make_episode, write_rlds  # TensorFlow side
+
     rng = np.random.default_rng(1)
     eps = (make_episode(images={"image_0": rng.integers(0, 255, (steps, size, size, 3), dtype=np.uint8)},
                         states=rng.normal(size=(steps, 7)), actions=rng.normal(0, 0.01, size=(steps, 7)),
@@ -86,11 +86,34 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=25)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--out", default="bench_prefs.json")
+    p.add_argument("--device-only", action="store_true",
+                   help="skip the end-to-end run (it reads RLDS, which needs TensorFlow on the machine)")
     args = p.parse_args(argv)
 
     sampler = make_sampler(args.policy, args.sampler, BRIDGE_V2_STATS)
     size = getattr(getattr(sampler, "base", sampler), "image_size", None) or (args.image_size, args.image_size)
     device = device_throughput(sampler, args.n, args.k, args.batch_size, size[0])
+    e2e = end_to_end(args) if not args.device_only else None
+    machine = {"platform": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
+               "host": f"{platform.machine()}, {os.cpu_count()} cores"}
+    hours_20m = 20e6 / device["comparisons_per_s"] / 3600
+    print(f"| path | groups/s | comparisons/s | 20M comparisons would take |")
+    print("| --- | --- | --- | --- |")
+    print(f"| device (sample N={args.n} + k-means K={args.k}, batch {args.batch_size}) | {device['groups_per_s']:.0f} | "
+          f"{device['comparisons_per_s']:.0f} | {hours_20m:.2f} h |")
+    if e2e:
+        print(f"| end to end ({e2e['groups']} tuples, {args.image_size}² images, incl. compile) | "
+              f"{e2e['groups_per_s']:.0f} | {e2e['comparisons_per_s']:.0f} | "
+              f"{20e6 / e2e['comparisons_per_s'] / 3600:.2f} h |")
+    print(f"policy: {args.policy} ({args.sampler}); machine: {machine}")
+    with open(args.out, "w") as f:
+        json.dump({"args": vars(args), "machine": machine, "device": device, "end_to_end": e2e}, f, indent=2)
+    return 0
+
+
+def end_to_end(args) -> dict:
+    from data_pipeline.generate import PrefsConfig, generate, summarize_prefs  # TensorFlow side
+
     with tempfile.TemporaryDirectory() as tmp:
         data = synthetic(os.path.join(tmp, "data"), args.episodes, args.steps, args.image_size)
         cfg = PrefsConfig(data_dir=data, policy=args.policy, sampler="random" if args.policy == "random" else args.sampler,
@@ -100,22 +123,8 @@ def main(argv=None) -> int:
         generate(cfg, out, 0, lambda stats: make_sampler(args.policy, args.sampler, stats))
         dt = time.perf_counter() - t0
         summary = summarize_prefs(out)
-    e2e = {"groups_per_s": summary["groups"] / dt, "comparisons_per_s": summary["comparisons"] / dt,
-           "seconds": dt, "groups": summary["groups"], "comparisons": summary["comparisons"]}
-    machine = {"platform": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
-               "host": f"{platform.machine()}, {os.cpu_count()} cores"}
-    hours_20m = 20e6 / device["comparisons_per_s"] / 3600
-    print(f"| path | groups/s | comparisons/s | 20M comparisons would take |")
-    print("| --- | --- | --- | --- |")
-    print(f"| device (sample N={args.n} + k-means K={args.k}, batch {args.batch_size}) | {device['groups_per_s']:.0f} | "
-          f"{device['comparisons_per_s']:.0f} | {hours_20m:.2f} h |")
-    print(f"| end to end ({summary['groups']} tuples, {args.image_size}² images, incl. compile) | "
-          f"{e2e['groups_per_s']:.0f} | {e2e['comparisons_per_s']:.0f} | "
-          f"{20e6 / e2e['comparisons_per_s'] / 3600:.2f} h |")
-    print(f"policy: {args.policy} ({args.sampler}); machine: {machine}")
-    with open(args.out, "w") as f:
-        json.dump({"args": vars(args), "machine": machine, "device": device, "end_to_end": e2e}, f, indent=2)
-    return 0
+    return {"groups_per_s": summary["groups"] / dt, "comparisons_per_s": summary["comparisons"] / dt,
+            "seconds": dt, "groups": summary["groups"], "comparisons": summary["comparisons"]}
 
 
 if __name__ == "__main__":
