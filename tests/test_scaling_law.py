@@ -1,0 +1,62 @@
+"""Scaling-law sweep: best-of-k, the power-law fit, bootstrap intervals, and the command's outputs."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from experiments import cli
+from experiments.scaling_law import best_of_k, bootstrap, fit_power_law, log_grid
+
+
+def test_log_grid():
+    assert log_grid(1).tolist() == [1]
+    assert log_grid(8).tolist() == [1, 2, 4, 8]
+    assert log_grid(10000).tolist()[-3:] == [4096, 8192, 10000]
+
+
+def test_best_of_k_is_the_prefix_minimum():
+    e = np.random.default_rng(0).uniform(size=(5, 64))
+    ks = log_grid(64)
+    got = best_of_k(e, ks)
+    direct = np.array([[e[t, :k].min() for k in ks] for t in range(5)])
+    np.testing.assert_array_equal(got, direct)
+    assert np.all(np.diff(got, axis=1) <= 0)
+
+
+def test_fit_recovers_an_exact_power_law():
+    ks = log_grid(1024)
+    fit = fit_power_law(ks, 0.5 * ks ** -0.3)
+    assert fit["a"] == pytest.approx(0.5, rel=1e-9) and fit["b"] == pytest.approx(-0.3, rel=1e-9)
+    assert fit["r2"] == pytest.approx(1.0)
+
+
+def test_bootstrap_interval_covers_the_true_exponent():
+    rng = np.random.default_rng(1)
+    ks = log_grid(256)
+    curves = 0.4 * ks[None, :] ** -0.2 * np.exp(rng.normal(0, 0.1, size=(200, 1)))  # per-tuple scale noise
+    out = bootstrap(curves, ks, reps=300, seed=0)
+    lo, hi = out["b_ci"]
+    assert lo <= -0.2 <= hi and hi - lo < 0.05
+    assert len(out["nrmse_ci"]) == len(ks)
+
+
+def test_sweep_command_writes_json_plot_and_report(bridge_debug_dir, tmp_path, capsys):
+    out = tmp_path / "sweep"
+    args = ["sweep", "scaling", "--data-dir", bridge_debug_dir, "--samplers", "random", "--tuples", "30",
+            "--max-samples", "256", "--chunk", "128", "--bootstrap", "100", "--out", str(out), "--no-progress"]
+    assert cli.main(args) == 0
+    data = json.loads((out / "scaling.json").read_text())
+    r = data["samplers"]["random"]
+    assert data["tuples"] == 30 and r["k"] == log_grid(256).tolist()
+    assert all(x >= y for x, y in zip(r["nrmse"], r["nrmse"][1:]))  # monotone
+    assert r["fit"]["b"] < 0 and r["fit"]["b_ci"][0] <= r["fit"]["b"] <= r["fit"]["b_ci"][1]
+    assert (out / "scaling.png").stat().st_size > 10_000 and "b (95% CI)" in (out / "report.md").read_text()
+    assert json.loads(capsys.readouterr().out)["curves"]["random"]["b"] == pytest.approx(r["fit"]["b"])
+
+
+def test_policy_samplers_need_a_policy(bridge_debug_dir, tmp_path, capsys):
+    assert cli.main(["sweep", "scaling", "--data-dir", bridge_debug_dir, "--samplers", "random,policy",
+                     "--out", str(tmp_path / "o")]) == 2
+    assert "need --policy" in capsys.readouterr().err
