@@ -200,6 +200,10 @@ def build_parser() -> argparse.ArgumentParser:
     inspect.set_defaults(func=_cmd_data_inspect)
     _add_prefs(groups)
     _add_sweep(groups)
+    from experiments import policy_cli, verifier_cli
+
+    policy_cli.register(groups)
+    verifier_cli.register(groups)
     return parser
 
 

@@ -251,3 +251,25 @@ def test_missing_policy_run_is_exit_2(bridge_debug_dir, tmp_path, capsys):
     assert cli.main(["prefs", "generate", "--data-dir", bridge_debug_dir, "--policy", str(tmp_path / "none"),
                      "--out", str(tmp_path / "o")]) == 2
     assert "rmjax: error:" in capsys.readouterr().err
+
+
+def test_generation_with_a_trained_base_policy(bridge_debug_dir, tmp_path, capsys):
+    """A tiny base policy trains on the debug set, then samples the candidates of every group."""
+    run = str(tmp_path / "policy")
+    assert cli.main(["policy", "train", "--data-dir", bridge_debug_dir, "--out", run, "--config", "tiny",
+                     "--steps", "30", "--batch-size", "16", "--lr", "1e-3"]) == 0
+    trained = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert trained["final_loss"] < trained["initial_loss"]
+    out = str(tmp_path / "prefs")
+    assert cli.main(["prefs", "generate", "--data-dir", bridge_debug_dir, "--policy", run, "--n", "24", "--k", "6",
+                     "--temperature", "0.7", "--batch-size", "32", "--out", out, "--no-progress"]) == 0
+    capsys.readouterr()
+    summary = summarize_prefs(out)
+    groups = [shards.decode_group(r) for p in shards.shard_paths(out) for r in shards.read_records(p)]
+    assert summary["complete"] and summary["groups"] == len(groups) == 250
+    ties = sum(preferences.comparison_counts(g["nrmse"], g["valid"])[1] for g in groups)
+    pairs = sum(int(g["valid"].sum()) * (int(g["valid"].sum()) - 1) // 2 for g in groups)
+    assert summary["comparisons"] == pairs - ties
+    for g in groups:  # no exact duplicate kept twice, whatever the policy repeats
+        kept = g["actions"][g["valid"]]
+        assert len({tuple(a) for a in kept}) == len(kept)

@@ -1,0 +1,161 @@
+"""Checkpoints of NNX states (model, optimizer, ...) with orbax, plus a JSON record of what they are.
+
+One checkpoint directory holds numbered steps (`DIR/<step>/`), each with one orbax item per state
+tree (`model`, `optimizer`, ...) and a `meta` item: a JSON file with whatever the caller needs to
+rebuild the model before restoring, typically the resolved config and the action statistics.
+
+    ckpt = Checkpointer(run_dir + "/checkpoints")
+    ckpt.save(step, {"model": nnx.state(model), "optimizer": nnx.state(opt)}, meta={...})
+    meta = ckpt.meta()                        # latest step's JSON
+    states = ckpt.restore({"model": nnx.state(abstract_model)})   # shapes checked first
+    nnx.update(model, states["model"])
+
+Before any array is read, every parameter's shape in the checkpoint is compared with the target
+built from the caller's config; a mismatch (or a missing/extra parameter) raises `ConfigError`
+naming the parameter and both shapes, instead of orbax's error from deep inside a thread pool.
+Generic over models: the policy uses it now, the verifier later.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Mapping
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+from flax import nnx
+
+from rmjax.errors import ConfigError
+
+META = "meta"
+
+
+def _to_tree(state: Any) -> Any:
+    """An `nnx.State` as a plain nested dict of arrays (what orbax stores); other pytrees as they are."""
+    return state.to_pure_dict() if isinstance(state, nnx.State) else state
+
+
+def _path_key(path) -> str:
+    parts = []
+    for entry in path:
+        for attr in ("key", "name", "idx"):
+            if hasattr(entry, attr):
+                parts.append(str(getattr(entry, attr)))
+                break
+        else:
+            parts.append(str(entry))
+    return "/".join(parts)
+
+
+def _shapes(tree: Any) -> dict[str, tuple[int, ...]]:
+    """`{"a/b/kernel": shape}` for every array-like leaf of `tree`."""
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return {_path_key(path): tuple(np.shape(leaf) if not hasattr(leaf, "shape") else leaf.shape)
+            for path, leaf in leaves}
+
+
+def check_shapes(item: str, saved: Mapping[str, tuple], wanted: Mapping[str, tuple], where: str) -> None:
+    """Raise `ConfigError` on the first parameter whose shape differs, or that only one side has."""
+    for key in sorted(set(saved) | set(wanted)):
+        if key not in saved:
+            raise ConfigError(f"checkpoint {where}: parameter '{item}/{key}' (shape {wanted[key]}) is not in the "
+                              f"checkpoint; the config does not match the one it was saved with")
+        if key not in wanted:
+            raise ConfigError(f"checkpoint {where}: parameter '{item}/{key}' (shape {saved[key]}) of the checkpoint "
+                              f"does not exist in the model built from the config")
+        if tuple(saved[key]) != tuple(wanted[key]):
+            raise ConfigError(f"checkpoint {where}: parameter '{item}/{key}' has shape {tuple(saved[key])} in the "
+                              f"checkpoint but {tuple(wanted[key])} in the model built from the config")
+
+
+class Checkpointer:
+    """A `ocp.CheckpointManager` over named state trees plus a JSON `meta` item per step."""
+
+    def __init__(self, directory: str, max_to_keep: int | None = 3, create: bool = True):
+        self.directory = os.path.abspath(directory)
+        if not create and not os.path.isdir(self.directory):
+            raise ConfigError(f"no checkpoint directory at {self.directory}")
+        options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=create)
+        self._manager = ocp.CheckpointManager(self.directory, options=options)
+
+    def latest_step(self) -> int | None:
+        return self._manager.latest_step()
+
+    def all_steps(self) -> list[int]:
+        return list(self._manager.all_steps())
+
+    def save(self, step: int, states: Mapping[str, Any], meta: Mapping[str, Any]) -> None:
+        """Save `states` (name -> `nnx.State` or pytree of arrays) and `meta` (JSON-able) as `step`.
+
+        Orbax writes to a temporary folder and renames it when complete, so a crash mid-save
+        leaves the previous steps readable. Saving waits for the write to finish.
+        """
+        if META in states:
+            raise ValueError(f"'{META}' is reserved for the JSON record")
+        items = {name: ocp.args.StandardSave(_to_tree(state)) for name, state in states.items()}
+        items[META] = ocp.args.JsonSave(dict(meta))
+        self._manager.save(int(step), args=ocp.args.Composite(**items), force=True)
+        self._manager.wait_until_finished()
+
+    def _step(self, step: int | None) -> int:
+        step = self.latest_step() if step is None else int(step)
+        if step is None:
+            raise ConfigError(f"no checkpoint in {self.directory}")
+        if step not in self.all_steps():
+            raise ConfigError(f"no checkpoint of step {step} in {self.directory}; it has {self.all_steps()}")
+        return step
+
+    def meta(self, step: int | None = None) -> dict[str, Any]:
+        """The JSON record saved with `step` (default: the latest)."""
+        step = self._step(step)
+        return dict(self._manager.restore(step, args=ocp.args.Composite(**{META: ocp.args.JsonRestore()}))[META])
+
+    def _saved_shapes(self, step: int, name: str) -> dict[str, tuple[int, ...]]:
+        """Shapes of item `name` of `step`, from orbax's metadata alone (no array is read).
+
+        Read from the item's folder rather than `CheckpointManager.item_metadata`, which only
+        knows items whose handler this manager has already used (not so in a fresh process).
+        """
+        path = os.path.join(self.directory, str(step), name)
+        if not os.path.isdir(path):
+            raise ConfigError(f"checkpoint {self.directory} step {step} has no item '{name}'")
+        metadata = ocp.StandardCheckpointer().metadata(path).item_metadata
+        return _shapes(metadata.tree if hasattr(metadata, "tree") else metadata)
+
+    def restore(self, targets: Mapping[str, Any], step: int | None = None) -> dict[str, Any]:
+        """Restore the named items into the structure of `targets` (concrete or abstract states).
+
+        Returns name -> a state of the target's type (an `nnx.State` for an `nnx.State`) holding
+        the checkpoint's arrays. Only the named items are read, so a model can be restored
+        without its optimizer.
+        """
+        step = self._step(step)
+        where = f"{self.directory} step {step}"
+        args = {}
+        for name, target in targets.items():
+            check_shapes(name, self._saved_shapes(step, name), _shapes(_to_tree(target)), where)
+            tree = _to_tree(target)
+            abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), tree)
+            args[name] = ocp.args.StandardRestore(abstract)
+        restored = self._manager.restore(step, args=ocp.args.Composite(**args))
+        out = {}
+        for name, target in targets.items():
+            if isinstance(target, nnx.State):
+                # Copy the target's State (variable types and metadata), then fill in the arrays.
+                state = jax.tree.map(lambda x: x, target)
+                nnx.replace_by_pure_dict(state, restored[name])
+                out[name] = state
+            else:
+                out[name] = restored[name]
+        return out
+
+    def close(self) -> None:
+        self._manager.wait_until_finished()
+        self._manager.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

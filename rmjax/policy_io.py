@@ -1,0 +1,47 @@
+"""Loading a trained base policy from its run directory as a `BasePolicySampler`."""
+
+from __future__ import annotations
+
+import os
+
+from flax import nnx
+
+from rmjax.actions import ActionStats
+from rmjax.checkpoint import Checkpointer
+from rmjax.errors import ConfigError
+from rmjax.models.policy import BasePolicySampler, PolicyConfig, abstract
+
+CHECKPOINT_DIR = "checkpoints"  # the layout of rmjax.policy_train's run directories
+
+
+def _checkpoint_dir(run_dir: str) -> str:
+    """`RUN/checkpoints`, or `run_dir` itself when it is the checkpoint folder."""
+    inner = os.path.join(run_dir, CHECKPOINT_DIR)
+    return inner if os.path.isdir(inner) else run_dir
+
+
+def load_policy(run_dir: str, step: int | None = None) -> BasePolicySampler:
+    """The policy of `run_dir` at `step` (default: the latest checkpoint), ready to `sample`.
+
+    The model is rebuilt from the config saved with the checkpoint, and every parameter's shape
+    is checked against it; a run without checkpoints, a checkpoint of another kind, or shapes
+    that do not match the saved config raise `ConfigError`.
+    """
+    if not os.path.isdir(run_dir):
+        raise ConfigError(f"policy run directory {run_dir!r} does not exist")
+    folder = _checkpoint_dir(run_dir)
+    ckpt = Checkpointer(folder, create=False)
+    try:
+        if ckpt.latest_step() is None:
+            raise ConfigError(f"{run_dir!r} holds no policy checkpoint (train one with 'rmjax policy train')")
+        meta = ckpt.meta(step)
+        if meta.get("kind") != "base_policy" or "policy" not in meta or "stats" not in meta:
+            raise ConfigError(f"the checkpoint in {folder!r} is not a base policy (kind {meta.get('kind')!r})")
+        config = PolicyConfig.from_dict(meta["policy"])
+        stats = ActionStats.from_dict(meta["stats"])
+        model = abstract(config)
+        graphdef, shapes = nnx.split(model)
+        state = ckpt.restore({"model": shapes}, step)["model"]
+    finally:
+        ckpt.close()
+    return BasePolicySampler(graphdef, state, stats, config)
