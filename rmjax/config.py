@@ -65,6 +65,9 @@ def _set(cfg, path: list[str], value: str, full_key: str):
         raise ConfigError(f"--set {full_key}: unknown key; valid keys are: {', '.join(keys(cfg))}")
     current = getattr(cfg, head)
     if len(path) > 1:
+        if current is None:  # an optional group that is off: setting a field turns it on with defaults
+            kinds = [a for a in typing.get_args(_field_types(type(cfg))[head]) if dataclasses.is_dataclass(a)]
+            current = kinds[0]() if kinds else None
         if not dataclasses.is_dataclass(current):
             raise ConfigError(f"--set {full_key}: {head} has no fields")
         return dataclasses.replace(cfg, **{head: _set(current, path[1:], value, full_key)})

@@ -22,6 +22,7 @@ import os
 import signal
 import sys
 import time
+import types
 from typing import Any, Callable, Iterator, Protocol
 
 import jax
@@ -151,6 +152,9 @@ class _TensorBoard:
     """Scalars to TensorBoard event files, without TensorFlow."""
 
     def __init__(self, folder: str):
+        # tensorboard's file I/O imports TensorFlow when it is installed, unless this marker module
+        # exists; the training process has no use for TensorFlow (its stub does the file writes).
+        sys.modules.setdefault("tensorboard.compat.notf", types.ModuleType("tensorboard.compat.notf"))
         from tensorboard.compat.proto import event_pb2, summary_pb2
         from tensorboard.summary.writer.event_file_writer import EventFileWriter
 

@@ -1,0 +1,100 @@
+"""`rmjax verifier train`: the VLM verifier on grouped comparisons, through `rmjax.train.fit`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from rmjax import config as config_lib
+from rmjax.errors import ConfigError
+
+
+def split_overrides(items: list[str]) -> tuple[list[str], list[str]]:
+    """`--set` items -> (train-config overrides, model-config overrides without the `model.` prefix)."""
+    train, model = [], []
+    for item in items:
+        (model if item.startswith("model.") else train).append(item[len("model."):] if item.startswith("model.") else item)
+    return train, model
+
+
+def verifier_task(model_cfg, seed: int):
+    """The `rmjax.train.Task` of a verifier config: build, forward over prompt arrays, host prepare."""
+    import numpy as np
+
+    from rmjax.models.lora import trainable_filter
+    from rmjax.models.verifier import KeySequence, Verifier, prompt_builder
+    from rmjax.prompt import PromptBatch
+    from rmjax.train import Task
+
+    builder = prompt_builder(model_cfg.tokenizer, model_cfg.vocab_size)
+    suffix = builder.suffix_ids
+    image_index = builder.image_index
+
+    def prepare(batch: dict) -> dict:
+        prompt = builder(batch["instruction"])
+        return {"image": batch["image"], "prefix_ids": prompt.prefix_ids, "prefix_mask": prompt.prefix_mask,
+                "action_tokens": batch["action_tokens"], "nrmse": batch["nrmse"], "valid": batch["valid"]}
+
+    def forward(model, b):
+        prompt = PromptBatch(prefix_ids=b["prefix_ids"], prefix_mask=b["prefix_mask"], suffix_ids=np.asarray(suffix),
+                             image_index=image_index)
+        return model(b["image"], prompt, b["action_tokens"])
+
+    return Task(build_model=lambda rngs: Verifier(model_cfg, rngs=KeySequence(seed)), forward=forward,
+                prepare=prepare, trainable=trainable_filter(model_cfg.lora))
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    import jax
+
+    from data_pipeline.loader import LoaderConfig, make_loader
+    from rmjax.models.verifier import verifier_preset
+    from rmjax.train import TrainConfig, fit, resolved
+
+    train_items, model_items = split_overrides(args.set)
+    cfg = config_lib.apply_overrides(TrainConfig(), train_items)
+    model_cfg = config_lib.apply_overrides(verifier_preset(args.config), model_items)
+    size = (model_cfg.vit.image_size, model_cfg.vit.image_size)
+    if cfg.groups_per_batch % jax.process_count():
+        raise ConfigError(f"groups_per_batch {cfg.groups_per_batch} must divide over {jax.process_count()} processes")
+    local = cfg.groups_per_batch // jax.process_count()
+    loader = LoaderConfig(os.path.abspath(args.prefs), groups_per_batch=local, image_size=size,
+                          vocab_size=model_cfg.vocab_size, seed=cfg.seed, num_epochs=None)
+    eval_loader = (LoaderConfig(os.path.abspath(args.eval_prefs), groups_per_batch=local, image_size=size,
+                                vocab_size=model_cfg.vocab_size, shuffle=False, num_epochs=1)
+                   if args.eval_prefs else None)
+    task = verifier_task(model_cfg, cfg.seed)
+    last = fit(task, cfg, args.run, resolved(cfg, model=model_cfg, loader=loader, eval_loader=eval_loader,
+                                              preset=args.config),
+               lambda: iter(make_loader(loader)),
+               (lambda: iter(make_loader(eval_loader))) if eval_loader else None,
+               progress=not args.no_progress and sys.stderr.isatty())
+    print(json.dumps({"run": args.run, **last}))
+    return 0
+
+
+def register(groups) -> None:
+    verifier = groups.add_parser("verifier", help="train the VLM action verifier",
+                                 description="The reward model R(a, s, I): ViT -> projector -> LLaMA-style decoder -> "
+                                             "scalar head, trained on grouped comparisons.")
+    cmds = verifier.add_subparsers(dest="cmd", metavar="SUBCOMMAND", required=True)
+    tr = cmds.add_parser(
+        "train", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        help="train on preference shards (resumable: rerun the same command)",
+        description=(
+            "Train with the grouped margin Bradley-Terry loss on the groups of --prefs, on a (data, fsdp, tensor) "
+            "mesh over every visible device. The resolved config is saved in RUN/config.json; rerunning the same "
+            "command resumes from RUN's last checkpoint at the exact next batch; a different config in RUN is an "
+            "error (exit 2). SIGTERM saves a checkpoint and exits 0. Metrics: RUN/metrics.jsonl and TensorBoard "
+            "event files in RUN/tensorboard."))
+    tr.add_argument("--config", required=True, choices=("tiny", "small", "1b", "llava-7b"), help="model preset")
+    tr.add_argument("--prefs", required=True, help="preference folder from 'rmjax prefs generate'")
+    tr.add_argument("--run", required=True, help="run directory (created, or resumed)")
+    tr.add_argument("--eval-prefs", help="held-out preference folder for pairwise accuracy")
+    tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config value, e.g. steps=2000, optim.lr=1e-4, alpha=0, loss=regression, "
+                         "mesh.fsdp=2, model.lora.rank=8, model.dtype=bfloat16 (repeatable)")
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    tr.set_defaults(func=_cmd_train)

@@ -1,0 +1,253 @@
+"""LLaMA-style decoder (RMSNorm, rotary embeddings, SwiGLU, causal grouped-query attention), no LM head.
+
+    embeddings [G, T, D] ── L x { x + attn(rms(x)); x + down(silu(gate(rms(x))) * up(rms(x))) } ── rms
+
+No projection has a bias (LLaMA). Rotary embeddings use LLaMA's "rotate half" layout (the one in
+Hugging Face checkpoints). With `num_kv_heads < num_heads`, query head `h` reads key/value head
+`h // (num_heads / num_kv_heads)`, as Hugging Face's `repeat_kv` does.
+
+Every layer runs on 4-D activations `[G, C, L, D]`: G groups, C rows per group, L tokens. A row
+attends causally to its own L tokens and, optionally, to a block of keys/values *shared* by all C
+rows of its group. That one shape serves all three uses:
+
+- prefill of a shared prefix: `C = 1`, no shared block; the keys/values are kept as the cache;
+- the K candidates of a group: `C = K` suffixes, the group's prefix cache as the shared block, so
+  the prefix is never copied K times (the shared einsum broadcasts over C);
+- a plain batch of full sequences: `C = 1`, no shared block.
+
+Softmax, norms and rotary phases are computed in fp32 whatever the compute dtype.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from rmjax.errors import ConfigError
+from rmjax.models.lora import LoRAConfig, maybe_lora
+
+_INIT = nnx.initializers.normal(0.02)
+_MASKED = -1e30  # finite, so a fully masked row gives a uniform softmax instead of NaN
+
+Cache = list  # per layer: (k [G, T, KV, hd], v [G, T, KV, hd]), rotary already applied to k
+
+
+@dataclasses.dataclass(frozen=True)
+class DecoderConfig:
+    """Shape of the decoder. `head_dim` None means `width // num_heads` (LLaMA)."""
+
+    vocab_size: int = 32000
+    width: int = 4096
+    num_layers: int = 32
+    num_heads: int = 32
+    num_kv_heads: int = 32
+    mlp_dim: int = 11008
+    head_dim: int | None = None
+    rms_eps: float = 1e-5
+    rope_theta: float = 10000.0
+
+    def __post_init__(self):
+        for name in ("vocab_size", "width", "num_layers", "num_heads", "num_kv_heads", "mlp_dim"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+                raise ConfigError(f"decoder config: {name} must be a positive integer, got {value!r}")
+        if self.head_dim is None and self.width % self.num_heads:
+            raise ConfigError(f"decoder config: width {self.width} is not a multiple of num_heads {self.num_heads} "
+                              f"(or set head_dim)")
+        if self.head_dim is not None and (not isinstance(self.head_dim, int) or self.head_dim < 1):
+            raise ConfigError(f"decoder config: head_dim must be a positive integer or None, got {self.head_dim!r}")
+        if self.num_heads % self.num_kv_heads:
+            raise ConfigError(f"decoder config: num_heads {self.num_heads} is not a multiple of "
+                              f"num_kv_heads {self.num_kv_heads} (grouped-query attention)")
+        if self.hd % 2:
+            raise ConfigError(f"decoder config: head_dim {self.hd} must be even for rotary embeddings")
+        if not self.rms_eps > 0 or not self.rope_theta > 0:
+            raise ConfigError(f"decoder config: rms_eps and rope_theta must be > 0, got {self.rms_eps!r}, "
+                              f"{self.rope_theta!r}")
+
+    @property
+    def hd(self) -> int:
+        """Per-head dimension."""
+        return self.head_dim if self.head_dim is not None else self.width // self.num_heads
+
+
+def _linear(d_in: int, d_out: int, axes: tuple[str, str], *, dtype, param_dtype, rngs: nnx.Rngs) -> nnx.Linear:
+    return nnx.Linear(d_in, d_out, use_bias=False, dtype=dtype, param_dtype=param_dtype,
+                      kernel_init=nnx.with_partitioning(_INIT, axes), rngs=rngs)
+
+
+class RMSNorm(nnx.Module):
+    """`x / rms(x) * scale`, normalized in fp32 and cast back before the scale (as LLaMA does)."""
+
+    def __init__(self, dim: int, eps: float, *, param_dtype=jnp.float32):
+        self.eps = float(eps)
+        self.scale = nnx.Param(jnp.ones((dim,), param_dtype), out_sharding=("norm",))
+
+    def __call__(self, x):
+        x32 = x.astype(jnp.float32)
+        y = (x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), axis=-1, keepdims=True) + self.eps)).astype(x.dtype)
+        return y * self.scale[...].astype(x.dtype)
+
+
+def rotary(x, positions, theta: float):
+    """Rotary embedding, LLaMA's rotate-half layout: `x [..., L, H, hd]`, `positions [..., L]` int."""
+    hd = x.shape[-1]
+    inv_freq = 1.0 / (theta ** (np.arange(0, hd, 2, dtype=np.float32) / hd))  # [hd/2]
+    angles = positions.astype(jnp.float32)[..., None] * inv_freq  # [..., L, hd/2]
+    angles = jnp.concatenate([angles, angles], axis=-1)[..., None, :]  # [..., L, 1, hd]
+    x32 = x.astype(jnp.float32)
+    half = hd // 2
+    rotated = jnp.concatenate([-x32[..., half:], x32[..., :half]], axis=-1)
+    return (x32 * jnp.cos(angles) + rotated * jnp.sin(angles)).astype(x.dtype)
+
+
+def attention(q, k, v, mask, shared=None):
+    """Causal attention of rows over their own keys and, optionally, a block shared by their group.
+
+    q     [G, C, L, KV, R, hd]  queries, heads grouped by the key/value head they read (R = H / KV)
+    k, v  [G, C, L, KV, hd]     the rows' own keys and values
+    mask  bool, broadcasts to [G, C, L, L]: True where query l may read own key s
+    shared: None or (k [G, T, KV, hd], v [G, T, KV, hd], mask bool [G, T]), keys every row of
+        group g reads in addition (before its own, in one softmax)
+    returns [G, C, L, KV, R, hd]
+    """
+    scale = q.shape[-1] ** -0.5
+    f32 = jnp.float32
+    own = jnp.einsum("gclnrd,gcsnd->gcnrls", q, k, preferred_element_type=f32)
+    parts = [jnp.where(mask[:, :, None, None], own, _MASKED)]
+    if shared is not None:
+        sk, sv, smask = shared
+        pre = jnp.einsum("gclnrd,gsnd->gcnrls", q, sk, preferred_element_type=f32)
+        parts.insert(0, jnp.where(smask[:, None, None, None, None, :], pre, _MASKED))
+    weights = jax.nn.softmax(jnp.concatenate(parts, axis=-1) * scale, axis=-1).astype(v.dtype)
+    t = 0 if shared is None else shared[0].shape[1]
+    out = jnp.einsum("gcnrls,gcsnd->gclnrd", weights[..., t:], v)
+    if shared is not None:
+        out = out + jnp.einsum("gcnrls,gsnd->gclnrd", weights[..., :t], sv)
+    return out
+
+
+class Attention(nnx.Module):
+    """q, k, v, o projections (optionally LoRA-adapted) with rotary embeddings on q and k."""
+
+    def __init__(self, cfg: DecoderConfig, lora: LoRAConfig | None, *, dtype, param_dtype, rngs: nnx.Rngs):
+        self.cfg = cfg
+        d, hd = cfg.width, cfg.hd
+        kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        proj = lambda name, d_in, d_out, axes: maybe_lora(_linear(d_in, d_out, axes, **kw), name, lora, axes,  # noqa: E731
+                                                          rngs=rngs)
+        self.q = proj("q", d, cfg.num_heads * hd, ("embed", "heads"))
+        self.k = proj("k", d, cfg.num_kv_heads * hd, ("embed", "kv_heads"))
+        self.v = proj("v", d, cfg.num_kv_heads * hd, ("embed", "kv_heads"))
+        self.o = proj("o", cfg.num_heads * hd, d, ("heads", "embed"))
+
+    def keys_values(self, h, positions):
+        """`h [..., L, D]` (normed) -> k, v `[..., L, KV, hd]`, rotary applied to k."""
+        cfg = self.cfg
+        k = self.k(h).reshape(*h.shape[:-1], cfg.num_kv_heads, cfg.hd)
+        v = self.v(h).reshape(*h.shape[:-1], cfg.num_kv_heads, cfg.hd)
+        return rotary(k, positions, cfg.rope_theta), v
+
+    def __call__(self, h, positions, mask, shared=None):
+        """`h [G, C, L, D]` (normed), `positions [G, C, L]` -> (`[G, C, L, D]`, (k, v) `[G, C, L, KV, hd]`)."""
+        cfg = self.cfg
+        g, c, length, _ = h.shape
+        q = rotary(self.q(h).reshape(g, c, length, cfg.num_heads, cfg.hd), positions, cfg.rope_theta)
+        q = q.reshape(g, c, length, cfg.num_kv_heads, cfg.num_heads // cfg.num_kv_heads, cfg.hd)
+        k, v = self.keys_values(h, positions)
+        out = attention(q, k, v, mask, shared)
+        return self.o(out.reshape(g, c, length, cfg.num_heads * cfg.hd)), (k, v)
+
+
+class MLP(nnx.Module):
+    """SwiGLU: `down(silu(gate(x)) * up(x))`."""
+
+    def __init__(self, cfg: DecoderConfig, lora: LoRAConfig | None, *, dtype, param_dtype, rngs: nnx.Rngs):
+        kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        self.gate = maybe_lora(_linear(cfg.width, cfg.mlp_dim, ("embed", "mlp"), **kw), "gate", lora,
+                               ("embed", "mlp"), rngs=rngs)
+        self.up = maybe_lora(_linear(cfg.width, cfg.mlp_dim, ("embed", "mlp"), **kw), "up", lora,
+                             ("embed", "mlp"), rngs=rngs)
+        self.down = maybe_lora(_linear(cfg.mlp_dim, cfg.width, ("mlp", "embed"), **kw), "down", lora,
+                               ("mlp", "embed"), rngs=rngs)
+
+    def __call__(self, x):
+        return self.down(jax.nn.silu(self.gate(x)) * self.up(x))
+
+
+class DecoderLayer(nnx.Module):
+    def __init__(self, cfg: DecoderConfig, lora: LoRAConfig | None, *, dtype, param_dtype, rngs: nnx.Rngs):
+        kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        self.attn_norm = RMSNorm(cfg.width, cfg.rms_eps, param_dtype=param_dtype)
+        self.attn = Attention(cfg, lora, **kw)
+        self.mlp_norm = RMSNorm(cfg.width, cfg.rms_eps, param_dtype=param_dtype)
+        self.mlp = MLP(cfg, lora, **kw)
+
+    def __call__(self, x, positions, mask, shared=None):
+        """`x [G, C, L, D]` -> (`[G, C, L, D]`, this layer's (k, v) `[G, C, L, KV, hd]`)."""
+        attended, kv = self.attn(self.attn_norm(x), positions, mask, shared)
+        x = x + attended
+        return x + self.mlp(self.mlp_norm(x)), kv
+
+
+def _causal(length: int):
+    return jnp.tril(jnp.ones((length, length), bool))
+
+
+class Decoder(nnx.Module):
+    """Token embedding, layers, final RMSNorm. Inputs are embeddings, so callers can splice in image tokens."""
+
+    def __init__(self, cfg: DecoderConfig, lora: LoRAConfig | None = None, *, dtype: Any = jnp.float32,
+                 param_dtype: Any = jnp.float32, remat: bool = False, rngs: nnx.Rngs):
+        self.cfg, self.dtype, self.remat = cfg, dtype, remat
+        self.embed_tokens = nnx.Param(_INIT(rngs.params(), (cfg.vocab_size, cfg.width), param_dtype),
+                                      out_sharding=("vocab", "embed"))
+        self.layers = nnx.List([DecoderLayer(cfg, lora, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+                                for _ in range(cfg.num_layers)])
+        self.norm = RMSNorm(cfg.width, cfg.rms_eps, param_dtype=param_dtype)
+
+    def embed(self, ids):
+        """int ids `[...]` -> `[..., D]` in the compute dtype."""
+        return jnp.take(self.embed_tokens[...], ids, axis=0).astype(self.dtype)
+
+    def _layer(self, layer, *args):
+        if self.remat:
+            return nnx.remat(lambda m, *a: m(*a))(layer, *args)
+        return layer(*args)
+
+    def __call__(self, x, positions, mask):
+        """Full causal sequences: `x [B, T, D]`, `positions [B, T]`, key `mask [B, T]` -> normed `[B, T, D]`."""
+        h, pos = x[:, None].astype(self.dtype), positions[:, None]
+        m = _causal(x.shape[1])[None, None] & mask[:, None, None, :]
+        for layer in self.layers:
+            h, _ = self._layer(layer, h, pos, m)
+        return self.norm(h[:, 0])
+
+    def prefill(self, x, positions, mask) -> Cache:
+        """The KV cache of prefixes `x [G, T, D]` (`positions [G, T]`, key `mask [G, T]`).
+
+        The last layer's output is not needed (only its keys/values are), so it is not computed."""
+        h, pos = x[:, None].astype(self.dtype), positions[:, None]
+        m = _causal(x.shape[1])[None, None] & mask[:, None, None, :]
+        cache = []
+        for layer in self.layers[:-1]:
+            h, (k, v) = self._layer(layer, h, pos, m)
+            cache.append((k[:, 0], v[:, 0]))
+        last = self.layers[-1]
+        k, v = last.attn.keys_values(last.attn_norm(h), pos)
+        cache.append((k[:, 0], v[:, 0]))
+        return cache
+
+    def extend(self, x, positions, cache: Cache, cache_mask):
+        """Rows that continue their group's cached prefix: `x [G, C, L, D]`, `positions [G, C, L]`,
+        `cache` from `prefill`, `cache_mask [G, T]` -> normed `[G, C, L, D]`."""
+        h = x.astype(self.dtype)
+        m = _causal(x.shape[2])[None, None]
+        for layer, (k, v) in zip(self.layers, cache):
+            h, _ = self._layer(layer, h, positions, m, (k, v, cache_mask))
+        return self.norm(h)

@@ -1,0 +1,309 @@
+"""The action verifier `R(a, s, I)`: ViT -> MLP projector -> LLaMA-style decoder -> scalar reward head.
+
+    images uint8 [G, H, W, 3] ── preprocess ── ViT ── projector ── image tokens [G, N, D]
+    PromptBatch (prefix text around the image) ────────────────┐
+                                                                ├─ decoder prefill, once per group
+                                                                │  -> KV cache of the prefix
+    action_tokens [G, K, 7] ‖ suffix text [S] ── K rows/group ──┴─ decoder extend (reads the cache)
+                                                                   -> final-norm hidden of the last
+                                                                      token ── reward head -> [G, K]
+
+The prefix (image + instruction, the same for the K candidates of a state) runs once per group;
+each candidate runs only its `7 + S` suffix tokens against the cached keys/values. Training
+backpropagates through the same function (the cache is just intermediate activations), so train
+and test time share one forward. `score_full` is the reference without any cache: each of the
+G*K full sequences on its own; a test checks the two agree.
+
+`score(model, image, instruction, actions, stats)` scores the K raw candidate actions of one state.
+Presets: `verifier_preset("tiny" | "small" | "1b" | "llava-7b")`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from rmjax import actions as actions_lib
+from rmjax import tokenizer as tok_lib
+from rmjax.actions import ACTION_DIM, NUM_BINS, ActionStats
+from rmjax.errors import ConfigError
+from rmjax.models.decoder import Decoder, DecoderConfig
+from rmjax.models.lora import TRAINABLE_LORA, HeadParam, LoRAConfig, merge_lora, trainable_filter  # noqa: F401
+from rmjax.models.vit import ViT, ViTConfig, linear, preprocess_images
+from rmjax.prompt import PromptBatch, PromptBuilder
+
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+@dataclasses.dataclass(frozen=True)
+class VerifierConfig:
+    """The whole verifier: towers, optional LoRA, tokenizer, dtypes, rematerialization.
+
+    `tokenizer`: "byte" (built in, `rmjax.tokenizer.ByteTokenizer`) or a path to a `tokenizer.json`.
+    `dtype`: compute dtype ("float32" or "bfloat16"); `param_dtype`: master weights (keep "float32").
+    `remat`: recompute each ViT/decoder block in the backward pass (memory for FLOPs).
+    """
+
+    vit: ViTConfig = ViTConfig()
+    decoder: DecoderConfig = DecoderConfig()
+    lora: LoRAConfig | None = None
+    tokenizer: str = tok_lib.BUILTIN
+    dtype: str = "float32"
+    param_dtype: str = "float32"
+    remat: bool = False
+
+    def __post_init__(self):
+        for name, kind in (("vit", ViTConfig), ("decoder", DecoderConfig)):
+            if not isinstance(getattr(self, name), kind):
+                raise ConfigError(f"verifier config: {name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
+        if self.lora is not None and not isinstance(self.lora, LoRAConfig):
+            raise ConfigError(f"verifier config: lora must be a LoRAConfig or None, got {type(self.lora).__name__}")
+        for name in ("dtype", "param_dtype"):
+            if getattr(self, name) not in DTYPES:
+                raise ConfigError(f"verifier config: {name} must be one of {sorted(DTYPES)}, got {getattr(self, name)!r}")
+        if not isinstance(self.remat, bool):
+            raise ConfigError(f"verifier config: remat must be true or false, got {self.remat!r}")
+        v = self.decoder.vocab_size
+        if self.tokenizer == tok_lib.BUILTIN and v < tok_lib.MIN_VOCAB:
+            raise ConfigError(f"verifier config: decoder.vocab_size {v} is too small for the byte tokenizer: it needs "
+                              f">= {tok_lib.MIN_VOCAB} ({tok_lib.NUM_TEXT_IDS} text ids + {NUM_BINS} action ids)")
+        if v <= NUM_BINS:
+            raise ConfigError(f"verifier config: decoder.vocab_size must exceed the {NUM_BINS} action tokens, got {v}")
+
+    @property
+    def vocab_size(self) -> int:
+        return self.decoder.vocab_size
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "VerifierConfig":
+        d = dict(d)
+        try:
+            vit = ViTConfig(**d.pop("vit", {}))
+            dec = DecoderConfig(**d.pop("decoder", {}))
+            lora = d.pop("lora", None)
+            lora = None if lora is None else LoRAConfig(**{**lora, "targets": tuple(lora.get("targets", ()))})
+            return cls(vit=vit, decoder=dec, lora=lora, **d)
+        except TypeError as e:  # unknown or missing field names
+            raise ConfigError(f"verifier config: {e}") from e
+
+
+PRESETS: dict[str, VerifierConfig] = {
+    # Seconds on a CPU: 16 image tokens, 1 ViT block built (2-deep tower, penultimate layer), GQA.
+    "tiny": VerifierConfig(
+        vit=ViTConfig(image_size=32, patch_size=8, width=64, num_layers=2, num_heads=4, mlp_dim=128),
+        decoder=DecoderConfig(vocab_size=640, width=64, num_layers=2, num_heads=4, num_kv_heads=2, mlp_dim=128)),
+    # ~100M: a ViT-S/16-sized tower at 224 px and a 768-wide, 12-layer GQA decoder on LLaMA's vocabulary.
+    "small": VerifierConfig(
+        vit=ViTConfig(image_size=224, patch_size=16, width=384, num_layers=12, num_heads=6, mlp_dim=1536),
+        decoder=DecoderConfig(vocab_size=32000, width=768, num_layers=10, num_heads=12, num_kv_heads=4, mlp_dim=2048)),
+    # ~1.2B: CLIP ViT-B/16 at 224 px and a TinyLlama-1.1B-shaped decoder (22 layers, GQA 32/4).
+    "1b": VerifierConfig(
+        vit=ViTConfig(image_size=224, patch_size=16, width=768, num_layers=12, num_heads=12, mlp_dim=3072),
+        decoder=DecoderConfig(vocab_size=32000, width=2048, num_layers=22, num_heads=32, num_kv_heads=4,
+                              mlp_dim=5632)),
+    # LLaVA-1.5-7B exactly: CLIP ViT-L/14 at 336 px (577 positions, penultimate layer, patch tokens),
+    # projector 1024 -> 4096 -> 4096, LLaMA-7B / Vicuna (32 x 4096, 32 heads, MLP 11008, vocab 32000),
+    # and the paper's LoRA (r = 512, alpha = 128, all seven projections), bf16 compute.
+    "llava-7b": VerifierConfig(
+        vit=ViTConfig(image_size=336, patch_size=14, width=1024, num_layers=24, num_heads=16, mlp_dim=4096,
+                      select_layer=-2, ln_eps=1e-5),
+        decoder=DecoderConfig(vocab_size=32000, width=4096, num_layers=32, num_heads=32, num_kv_heads=32,
+                              mlp_dim=11008, rms_eps=1e-5, rope_theta=10000.0),
+        lora=LoRAConfig(rank=512, alpha=128.0), dtype="bfloat16"),
+}
+
+
+def verifier_preset(name: str, **overrides) -> VerifierConfig:
+    """A preset by name, with top-level fields replaced (`verifier_preset("tiny", lora=LoRAConfig(8, 16))`)."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown verifier preset {name!r}; choose one of {sorted(PRESETS)}")
+    try:
+        return dataclasses.replace(PRESETS[name], **overrides)
+    except TypeError as e:
+        raise ConfigError(f"verifier preset {name!r}: {e}") from e
+
+
+# ---------------------------------------------------------------------------------------------
+# Modules
+
+
+class Projector(nnx.Module):
+    """LLaVA's 2-layer MLP: `linear_2(gelu(linear_1(x)))`, vision width -> decoder width (exact GELU)."""
+
+    def __init__(self, d_vision: int, d_model: int, *, dtype, param_dtype, rngs: nnx.Rngs):
+        kw = dict(bias=True, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        self.linear_1 = linear(d_vision, d_model, ("vision_embed", "mlp"), **kw)
+        self.linear_2 = linear(d_model, d_model, ("mlp", "embed"), **kw)
+
+    def __call__(self, x):
+        return self.linear_2(jax.nn.gelu(self.linear_1(x), approximate=False))
+
+
+class RewardHead(nnx.Module):
+    """`h [..., D] -> [...]` fp32 scalar: `h @ kernel [D, 1] + bias [1]`. Its params are `HeadParam`s
+    (new for the task, so trained even when the backbone is frozen under LoRA)."""
+
+    def __init__(self, d_model: int, *, param_dtype, rngs: nnx.Rngs):
+        init = nnx.initializers.normal(0.02)
+        self.kernel = HeadParam(init(rngs.params(), (d_model, 1), param_dtype), out_sharding=("embed", "reward"))
+        self.bias = HeadParam(jnp.zeros((1,), param_dtype), out_sharding=("reward",))
+
+    def __call__(self, h):
+        out = h.astype(jnp.float32) @ self.kernel[...].astype(jnp.float32) + self.bias[...].astype(jnp.float32)
+        return out[..., 0]
+
+
+def _check_inputs(images, prompt: PromptBatch, action_tokens):
+    g = images.shape[0]
+    if prompt.prefix_ids.shape[0] != g or action_tokens.shape[0] != g:
+        raise ConfigError(f"verifier inputs disagree on the number of groups: images {tuple(images.shape)}, "
+                          f"prompt {tuple(prompt.prefix_ids.shape)}, action_tokens {tuple(action_tokens.shape)}")
+    if action_tokens.ndim != 3 or action_tokens.shape[-1] != ACTION_DIM:
+        raise ConfigError(f"action_tokens must be [G, K, {ACTION_DIM}], got {tuple(action_tokens.shape)}")
+
+
+class Verifier(nnx.Module):
+    """The reward model. Call it on a batch of groups; see the module docstring.
+
+    `rngs` is anything with a `params()` method returning a fresh key: `nnx.Rngs(params=seed)` or
+    `KeySequence(seed)` (what `build_verifier` uses; much faster to trace at 7B).
+    """
+
+    def __init__(self, cfg: VerifierConfig, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        dtype, param_dtype = DTYPES[cfg.dtype], DTYPES[cfg.param_dtype]
+        kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        self.vit = ViT(cfg.vit, remat=cfg.remat, **kw)
+        self.projector = Projector(cfg.vit.width, cfg.decoder.width, **kw)
+        self.decoder = Decoder(cfg.decoder, cfg.lora, remat=cfg.remat, **kw)
+        self.head = RewardHead(cfg.decoder.width, param_dtype=param_dtype, rngs=rngs)
+
+    def encode_image(self, images):
+        """uint8 `[G, H, W, 3]` (any size) -> image tokens `[G, N, D]` in the decoder's width."""
+        return self.projector(self.vit(preprocess_images(images, self.cfg.vit.image_size)))
+
+    def prefix(self, images, prompt: PromptBatch):
+        """Prefix embeddings `[G, T, D]`, key mask `[G, T]` and positions `[G, T]`, T = P + N.
+
+        Image tokens go in at `prompt.image_index`; positions count real tokens only (padding
+        repeats its predecessor's position and is masked), so padding changes no result."""
+        img = self.encode_image(images)
+        text = self.decoder.embed(jnp.asarray(prompt.prefix_ids))
+        b = prompt.image_index
+        x = jnp.concatenate([text[:, :b], img.astype(text.dtype), text[:, b:]], axis=1)
+        m = jnp.asarray(prompt.prefix_mask, bool)
+        mask = jnp.concatenate([m[:, :b], jnp.ones(img.shape[:2], bool), m[:, b:]], axis=1)
+        positions = jnp.maximum(jnp.cumsum(mask, axis=1) - 1, 0)
+        return x, mask, positions
+
+    def suffix_ids(self, prompt: PromptBatch, action_tokens):
+        """Per-candidate suffix ids `[G, K, 7 + S]`: the action tokens, then the shared suffix text."""
+        g, k, _ = action_tokens.shape
+        tail = jnp.broadcast_to(jnp.asarray(prompt.suffix_ids, jnp.int32), (g, k, prompt.suffix_ids.shape[0]))
+        return jnp.concatenate([jnp.asarray(action_tokens, jnp.int32), tail], axis=-1)
+
+    def __call__(self, images, prompt: PromptBatch, action_tokens):
+        """Prefix-shared rewards: images uint8 `[G, H, W, 3]`, `prompt` of G states, `action_tokens
+        int32 [G, K, 7]` -> fp32 `[G, K]`. The prefix runs once per group; the K candidates as
+        `[G, K, 7 + S]` suffix rows over its KV cache. Differentiable end to end."""
+        _check_inputs(images, prompt, action_tokens)
+        x, mask, positions = self.prefix(images, prompt)
+        cache = self.decoder.prefill(x, positions, mask)
+        ids = self.suffix_ids(prompt, action_tokens)
+        start = mask.sum(axis=1).astype(jnp.int32)  # [G]: the first suffix token's position
+        pos = start[:, None, None] + jnp.arange(ids.shape[-1], dtype=jnp.int32)
+        pos = jnp.broadcast_to(pos, ids.shape)
+        h = self.decoder.extend(self.decoder.embed(ids), pos, cache, mask)  # [G, K, L, D]
+        return self.head(h[:, :, -1])
+
+    def score_full(self, images, prompt: PromptBatch, action_tokens):
+        """Reference rewards `[G, K]` without a cache: every candidate's whole sequence (prefix
+        repeated) runs as its own row of a `[G*K, T + 7 + S]` batch. Same inputs as `__call__`."""
+        _check_inputs(images, prompt, action_tokens)
+        x, mask, _ = self.prefix(images, prompt)
+        g, t, d = x.shape
+        ids = self.suffix_ids(prompt, action_tokens)
+        k, length = ids.shape[1], ids.shape[2]
+        rows = jnp.concatenate([jnp.repeat(x, k, axis=0), self.decoder.embed(ids).reshape(g * k, length, d)], axis=1)
+        row_mask = jnp.concatenate([jnp.repeat(mask, k, axis=0), jnp.ones((g * k, length), bool)], axis=1)
+        positions = jnp.maximum(jnp.cumsum(row_mask, axis=1) - 1, 0)
+        h = self.decoder(rows, positions, row_mask)
+        return self.head(h[:, -1]).reshape(g, k)
+
+
+# ---------------------------------------------------------------------------------------------
+# Building, counting, scoring
+
+
+class KeySequence:
+    """Parameter keys `fold_in(key(seed), 1), fold_in(key(seed), 2), ...`, handed to modules as their `rngs`.
+
+    Modules only call `rngs.params()`, which this provides. It stands in for `nnx.Rngs` because
+    that one stores its counter in a Variable: under `eval_shape`/`jit` each increment of a traced
+    counter makes flax query the tracer's sharding, which JAX answers by scanning the whole trace
+    so far, quadratic in model size (the 7B abstract model took ~20 s to build that way, ~1 s
+    this way). The counter here is a Python int, so tracing costs nothing extra.
+    """
+
+    def __init__(self, seed: int = 0):
+        self._key, self._count = jax.random.key(seed), 0
+
+    def params(self) -> jax.Array:
+        self._count += 1
+        return jax.random.fold_in(self._key, self._count)
+
+
+def build_verifier(cfg: VerifierConfig, seed: int = 0) -> Verifier:
+    """A freshly initialized verifier. Eager sharding is off, so it builds without a mesh (CPU tests);
+    the trainer places the state with `rmjax.sharding.state_shardings` (or builds it inside a jit
+    with those out-shardings: `nnx.jit(lambda: build_verifier(cfg, seed))`)."""
+    with nnx.use_eager_sharding(False):
+        return Verifier(cfg, rngs=KeySequence(seed))
+
+
+def abstract_verifier(cfg: VerifierConfig) -> Verifier:
+    """The verifier's structure with `ShapeDtypeStruct`s for values: allocates nothing (7B included)."""
+    with nnx.use_eager_sharding(False):
+        return nnx.eval_shape(lambda: Verifier(cfg, rngs=KeySequence(0)))
+
+
+def count_params(model: nnx.Module, wrt: Any = nnx.Param) -> int:
+    """Number of scalars in the variables of `model` that `wrt` selects (works on abstract models)."""
+    return int(sum(int(np.prod(x.shape)) for x in jax.tree.leaves(nnx.state(model, wrt))))
+
+
+@functools.lru_cache(maxsize=8)
+def prompt_builder(tokenizer: str, vocab_size: int, text_len: int | None = None) -> PromptBuilder:
+    """The (cached) host-side prompt builder for a config's tokenizer: `prompt_builder(cfg.tokenizer,
+    cfg.vocab_size)(batch["instruction"])` gives the `PromptBatch` a training step takes."""
+    return PromptBuilder(tok_lib.load_tokenizer(tokenizer, vocab_size), text_len=text_len)
+
+
+@functools.partial(jax.jit, static_argnames=("graphdef",))
+def _score_jit(graphdef, state, images, prompt, action_tokens):
+    return nnx.merge(graphdef, state)(images, prompt, action_tokens)
+
+
+def score(model: Verifier, image, instruction: str, actions, stats: ActionStats = actions_lib.BRIDGE_V2_STATS):
+    """Rewards `[K]` (numpy fp32) of K raw candidate actions `[K, 7]` for one state: `image` uint8
+    `[H, W, 3]` and its `instruction`. Actions are tokenized with `stats` (`rmjax.actions.encode`)."""
+    acts = np.asarray(actions, np.float32)
+    if acts.ndim != 2 or acts.shape[1] != ACTION_DIM:
+        raise ConfigError(f"actions must be [K, {ACTION_DIM}], got {acts.shape}")
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[-1] != 3:
+        raise ConfigError(f"image must be [H, W, 3], got {image.shape}")
+    cfg = model.cfg
+    prompt = prompt_builder(cfg.tokenizer, cfg.vocab_size)([instruction])
+    tokens = actions_lib.encode(acts, cfg.vocab_size, stats)[None].astype(np.int32)
+    graphdef, state = nnx.split(model)
+    return np.asarray(_score_jit(graphdef, state, image[None], prompt, tokens))[0]

@@ -1,0 +1,310 @@
+"""The verifier model: shapes, prefix-shared == full-sequence scoring, GQA, LoRA, presets, sharding axes."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from flax import nnx
+
+from rmjax import actions, sharding
+from rmjax.errors import ConfigError
+from rmjax.models import lora as lora_lib
+from rmjax.models import verifier as V
+from rmjax.models.decoder import DecoderConfig
+from rmjax.models.lora import TRAINABLE_LORA, FROZEN_UNDER_LORA, LoRAConfig, merge_lora
+from rmjax.models.vit import CLIP_MEAN, ViTConfig, preprocess_images
+
+TINY = V.verifier_preset("tiny")
+INSTRUCTIONS = ["put the eggplant in the basket", "Open the drawer.",
+                "pick up the small green block on the far left side of the table and stack it on the yellow one"]
+
+forward = nnx.jit(lambda m, im, p, a: m(im, p, a))
+forward_full = nnx.jit(lambda m, im, p, a: m.score_full(im, p, a))
+
+
+def _inputs(cfg=TINY, g=3, k=4, seed=0, instructions=INSTRUCTIONS, size=(32, 32)):
+    """Images already at the ViT's size (so compiled tests skip the resize), prompts, tokens, raw actions."""
+    rng = np.random.default_rng(seed)
+    images = rng.integers(0, 256, (g, *size, 3), dtype=np.uint8)
+    raw = rng.uniform(actions.BRIDGE_V2_STATS.q01, actions.BRIDGE_V2_STATS.q99, (g, k, 7))
+    tokens = actions.encode(raw, cfg.vocab_size).astype(np.int32)
+    prompt = V.prompt_builder(cfg.tokenizer, cfg.vocab_size)(instructions[:g])
+    return images, prompt, tokens, raw
+
+
+def _rel(a, b):
+    """max |a - b| / max |b|: relative error on the scale of the outputs."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
+
+
+def _sharpen_head(model, scale=50.0):
+    """Rewards of a random model are ~1e-2; scale the head so comparisons are made at O(1)."""
+    model.head.kernel[...] = model.head.kernel[...] * scale
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    model = V.build_verifier(TINY, seed=0)
+    _sharpen_head(model)
+    return model
+
+
+def test_shapes_and_dtypes(tiny):
+    images, prompt, tokens, _ = _inputs()
+    assert prompt.prefix_ids.shape[0] == 3 and prompt.prefix_ids.shape == prompt.prefix_mask.shape
+    rewards = forward(tiny, images, prompt, tokens)
+    assert rewards.shape == (3, 4) and rewards.dtype == jnp.float32
+    assert np.all(np.isfinite(rewards))
+    assert float(np.std(np.asarray(rewards))) > 0  # candidates and states are told apart
+    # Any image size goes in (padded to square, resized); checked by shape only, nothing compiled.
+    odd = np.zeros((3, 40, 48, 3), np.uint8)
+    img = nnx.eval_shape(lambda m: m.encode_image(odd), tiny)
+    assert img.shape == (3, TINY.vit.num_patches, TINY.decoder.width)
+    assert nnx.eval_shape(lambda m: m(odd, prompt, tokens), tiny).shape == (3, 4)
+
+
+def test_prefix_shared_equals_full_sequences(tiny):
+    """The cached path equals running each of the G*K full sequences alone (fp32), with prefixes of
+    different instruction lengths padded to one width."""
+    images, prompt, tokens, _ = _inputs()
+    lengths = prompt.prefix_mask.sum(1)
+    assert len(set(lengths.tolist())) == 3 and not prompt.prefix_mask.all()  # real padding in play
+    shared = forward(tiny, images, prompt, tokens)
+    full = forward_full(tiny, images, prompt, tokens)
+    assert _rel(shared, full) <= 1e-5
+
+
+def test_padding_changes_nothing_and_score(tiny):
+    """A state scored on its own through the one-state `score` helper (raw actions in, its prompt
+    padded for itself alone) gets the rewards it gets inside a batch padded for a longer one."""
+    images, prompt, tokens, raw = _inputs()
+    batched = np.asarray(forward(tiny, images, prompt, tokens))
+    row = 1  # the shortest instruction: the most padding in the batch
+    alone_prompt = V.prompt_builder(TINY.tokenizer, TINY.vocab_size)([INSTRUCTIONS[row]])
+    assert (~alone_prompt.prefix_mask).sum() < (~prompt.prefix_mask[row]).sum()
+    out = V.score(tiny, images[row], INSTRUCTIONS[row], raw[row])
+    assert out.shape == (4,) and out.dtype == np.float32
+    assert _rel(out, batched[row]) <= 1e-5
+
+
+def _with_decoder(cfg, **changes):
+    return dataclasses.replace(cfg, decoder=dataclasses.replace(cfg.decoder, **changes))
+
+
+def test_grouped_query_attention_equals_repeated_heads(tiny):
+    """GQA (4 query heads over 2 kv heads) == multi-head attention whose k/v weights repeat each kv
+    head for the query heads that read it; so the grouping is the `repeat_kv` one."""
+    assert TINY.decoder.num_kv_heads == 2 and TINY.decoder.num_heads == 4
+    mha = V.build_verifier(_with_decoder(TINY, num_kv_heads=4), seed=1)
+    decoder_kv = lambda path, _: path[0] == "decoder" and path[-2:-1] in (("k",), ("v",))  # noqa: E731
+    nnx.update(mha, nnx.state(tiny, nnx.Not(decoder_kv)))
+    hd, rep = TINY.decoder.hd, 2
+    for src, dst in zip(tiny.decoder.layers, mha.decoder.layers):
+        for name in ("k", "v"):
+            w = getattr(src.attn, name).kernel[...]  # [D, KV * hd]
+            expanded = jnp.repeat(w.reshape(w.shape[0], -1, hd), rep, axis=1).reshape(w.shape[0], -1)
+            getattr(dst.attn, name).kernel[...] = expanded
+    images, prompt, tokens, _ = _inputs()
+    assert _rel(forward(mha, images, prompt, tokens), forward(tiny, images, prompt, tokens)) <= 1e-5
+
+
+LORA_TINY = dataclasses.replace(TINY, lora=LoRAConfig(rank=4, alpha=8.0))
+
+
+def test_lora_starts_at_base_and_merges_exactly():
+    model = V.build_verifier(LORA_TINY, seed=3)
+    _sharpen_head(model)
+    n_lora = V.count_params(model, lora_lib.LoRAParam)
+    d, m, r = TINY.decoder.width, TINY.decoder.mlp_dim, 4
+    kv = TINY.decoder.num_kv_heads * TINY.decoder.hd
+    per_layer = r * ((d + d) * 2 + (d + kv) * 2 + (d + m) * 3)
+    assert n_lora == TINY.decoder.num_layers * per_layer
+    images, prompt, tokens, _ = _inputs()
+    adapted = forward(model, images, prompt, tokens)
+
+    # B = 0: the merged model (plain kernels W + s A B = W) computes what the adapted one does.
+    base = merge_lora(model)
+    assert base.cfg.lora is None and model.cfg.lora is not None  # the original is untouched
+    assert V.count_params(base, lora_lib.LoRAParam) == 0
+    fresh = V.abstract_verifier(dataclasses.replace(LORA_TINY, lora=None))
+    same_tree = jax.tree.map(lambda a, b: a.shape == b.shape, nnx.state(base, nnx.Param), nnx.state(fresh, nnx.Param))
+    assert all(jax.tree.leaves(same_tree))
+    np.testing.assert_array_equal(np.asarray(forward(base, images, prompt, tokens)), np.asarray(adapted))
+
+    # Non-zero adapters: merged == unmerged.
+    rng = np.random.default_rng(0)
+    for _, layer in model.iter_modules():
+        if isinstance(layer, lora_lib.LoRALinear):
+            layer.lora_b[...] = jnp.asarray(rng.normal(0, 0.05, layer.lora_b.shape), jnp.float32)
+    unmerged = forward(model, images, prompt, tokens)
+    assert _rel(unmerged, adapted) > 1e-3  # the adapters now matter
+    merged = merge_lora(model)
+    assert _rel(forward(merged, images, prompt, tokens), unmerged) <= 1e-5
+    np.testing.assert_array_equal(np.asarray(forward(model, images, prompt, tokens)), np.asarray(unmerged))
+
+
+def test_lora_training_leaves_base_untouched():
+    """With the trainer's filter, gradients and updates reach only the adapters and the reward head,
+    and the prefix-shared path's gradients equal the full-sequence path's."""
+    model = V.build_verifier(LORA_TINY, seed=4)
+    images, prompt, tokens, _ = _inputs(g=2, k=2)
+    frozen_before = jax.tree.map(np.asarray, nnx.state(model, FROZEN_UNDER_LORA))
+    lora_before = jax.tree.map(np.asarray, nnx.state(model, TRAINABLE_LORA))
+    optimizer = nnx.Optimizer(model, optax.adam(1e-2), wrt=TRAINABLE_LORA)
+
+    def pair_loss(rewards):
+        return -jnp.mean(jax.nn.log_sigmoid(rewards[:, 0] - rewards[:, 1]))
+
+    @nnx.jit
+    def step(m, opt):  # one compile for both paths' gradients
+        diff = nnx.DiffState(0, TRAINABLE_LORA)
+        grads = nnx.grad(lambda mm: pair_loss(mm(images, prompt, tokens)), argnums=diff)(m)
+        grads_full = nnx.grad(lambda mm: pair_loss(mm.score_full(images, prompt, tokens)), argnums=diff)(m)
+        opt.update(m, grads)
+        return grads, grads_full
+
+    grads, grads_full = step(model, optimizer)
+    # Training backpropagates through the KV cache: its gradients are the full-sequence ones.
+    for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(grads_full)):
+        scale = float(np.abs(b).max())
+        if scale > 1e-8:  # A (while B = 0) and the head bias have exactly zero gradient
+            assert float(np.abs(np.asarray(a) - np.asarray(b)).max()) <= 1e-4 * scale
+    grad_types = {type(v) for v in jax.tree.leaves(grads, is_leaf=lambda x: isinstance(x, nnx.Variable))}
+    assert grad_types <= {lora_lib.LoRAParam, lora_lib.HeadParam}, grad_types
+    step(model, optimizer)
+    frozen_after = jax.tree.map(np.asarray, nnx.state(model, FROZEN_UNDER_LORA))
+    for a, b in zip(jax.tree.leaves(frozen_before), jax.tree.leaves(frozen_after)):
+        np.testing.assert_array_equal(a, b)  # bitwise: never updated
+    lora_after = jax.tree.map(np.asarray, nnx.state(model, TRAINABLE_LORA))
+    moved = {jax.tree_util.keystr(path): not np.array_equal(a, b) for (path, a), b in
+             zip(jax.tree.leaves_with_path(lora_before), jax.tree.leaves(lora_after))}
+    # Every adapter moved (A once B is off zero) and the head kernel; the head bias cancels in a
+    # pairwise loss, so its gradient is exactly zero.
+    assert all(v for k, v in moved.items() if "bias" not in k), moved
+    assert lora_lib.trainable_filter(None) is nnx.Param and lora_lib.trainable_filter(LORA_TINY.lora) is TRAINABLE_LORA
+
+
+def test_bf16_compute_and_remat():
+    """bf16 compute keeps fp32 master weights and tracks fp32; remat puts each block under a
+    checkpoint in the gradient (JAX guarantees the values; checked by tracing, nothing compiled)."""
+    images, prompt, tokens, _ = _inputs()
+    ref = V.build_verifier(TINY, seed=0)
+    _sharpen_head(ref)
+    bf16 = V.build_verifier(dataclasses.replace(TINY, dtype="bfloat16"), seed=0)
+    nnx.update(bf16, nnx.state(ref))
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(nnx.state(bf16, nnx.Param)))
+    assert _rel(forward(bf16, images, prompt, tokens), forward(ref, images, prompt, tokens)) < 0.1
+
+    def grad_jaxpr(cfg):
+        graphdef, state = nnx.split(V.abstract_verifier(cfg))
+        loss = lambda st: jnp.sum(nnx.merge(graphdef, st)(images, prompt, tokens) ** 2)  # noqa: E731
+        return str(jax.make_jaxpr(jax.grad(loss))(state))
+
+    n_blocks = TINY.vit.num_used_layers + TINY.decoder.num_layers
+    assert grad_jaxpr(dataclasses.replace(TINY, remat=True)).count("remat2[") >= n_blocks
+
+
+# ---------------------------------------------------------------------------------------------
+# Presets and parameter counts (abstract: nothing is allocated)
+
+
+def _llava_7b_hand_count() -> tuple[int, int]:
+    """LLaVA-1.5-7B as built here, from the published dimensions (not from our config objects).
+
+    Vision: CLIP ViT-L/14-336, 23 of its 24 blocks (LLaVA reads the penultimate hidden state; the
+    last block and the post-layernorm are never used). Decoder: LLaMA-7B without its LM head.
+    """
+    w, mlp, layers_used = 1024, 4096, 23
+    vit_block = 4 * (w * w + w) + 2 * (2 * w) + (w * mlp + mlp) + (mlp * w + w)  # q k v o, 2 LNs, fc1 fc2
+    vit = 14 * 14 * 3 * w + w + 577 * w + 2 * w + layers_used * vit_block  # patch, class, positions, ln_pre
+    assert vit + vit_block + 2 * w == 303_507_456  # the full CLIP-L/336 vision tower, as published
+    d, ff, vocab, n_layers = 4096, 11008, 32000, 32
+    projector = (1024 * d + d) + (d * d + d)
+    llama_block = 4 * d * d + 3 * d * ff + 2 * d  # q k v o, gate up down, 2 RMSNorms
+    llama = vocab * d + n_layers * llama_block + d  # embeddings, blocks, final norm
+    assert llama + vocab * d == 6_738_415_616  # LLaMA-7B with its LM head, as published
+    head = d + 1
+    r = 512
+    lora = n_layers * r * (4 * (d + d) + 2 * (d + ff) + (ff + d))
+    return vit + projector + llama + head, lora
+
+
+def test_llava_7b_parameter_count():
+    cfg = V.verifier_preset("llava-7b")
+    model = V.abstract_verifier(cfg)
+    base = V.count_params(model, FROZEN_UNDER_LORA) + V.count_params(model, lora_lib.HeadParam)
+    adapters = V.count_params(model, lora_lib.LoRAParam)
+    want_base, want_lora = _llava_7b_hand_count()
+    print(f"\nllava-7b: {base:,} base parameters (hand formula {want_base:,}), "
+          f"{adapters:,} LoRA r=512 parameters (hand formula {want_lora:,})")
+    assert base == want_base and adapters == want_lora
+    assert V.count_params(model) == base + adapters
+    assert cfg.vit.num_positions == 577 and cfg.vit.num_tokens == 576
+
+
+@pytest.mark.parametrize("name,low,high", [("tiny", 1e5, 1e6), ("small", 0.8e8, 1.3e8), ("1b", 0.9e9, 1.3e9)])
+def test_preset_sizes(name, low, high):
+    n = V.count_params(V.abstract_verifier(V.verifier_preset(name)))
+    print(f"\n{name}: {n:,} parameters")
+    assert low <= n <= high
+
+
+def test_every_parameter_has_logical_axes():
+    """Each parameter names one logical axis per dim, all from rmjax.sharding's table, and the
+    tiny model places on an 8-device (data, fsdp, tensor) mesh."""
+    model = V.abstract_verifier(dataclasses.replace(TINY, lora=LoRAConfig(rank=4, alpha=8.0)))
+    state = nnx.state(model, nnx.Param)
+    specs = nnx.get_partition_spec(state)
+    for (path, spec), leaf in zip(jax.tree.leaves_with_path(specs, is_leaf=lambda x: isinstance(x, jax.sharding.PartitionSpec)),
+                                  jax.tree.leaves(state)):
+        assert isinstance(spec, jax.sharding.PartitionSpec) and len(spec) == leaf.ndim, (path, spec)
+        assert all(name in sharding.LOGICAL_RULES for name in spec), (path, spec)
+    if len(jax.devices()) == 8:
+        mesh = sharding.make_mesh(data=2, fsdp=2, tensor=2)
+        shardings = sharding.state_shardings(state, mesh)
+        assert len(jax.tree.leaves(shardings)) == len(jax.tree.leaves(state))
+
+
+# ---------------------------------------------------------------------------------------------
+# Configs and preprocessing
+
+
+@pytest.mark.parametrize("make,match", [
+    (lambda: V.verifier_preset("nope"), "unknown verifier preset"),
+    (lambda: _with_decoder(TINY, vocab_size=512), "too small for the byte tokenizer"),
+    (lambda: DecoderConfig(width=64, num_heads=4, num_kv_heads=3), "num_kv_heads"),
+    (lambda: ViTConfig(num_layers=4, select_layer=-6), "select_layer"),
+    (lambda: ViTConfig(image_size=30, patch_size=8), "multiple of patch_size"),
+    (lambda: LoRAConfig(rank=8, targets=("q", "lm_head")), "targets"),
+    (lambda: dataclasses.replace(TINY, dtype="float16"), "dtype"),
+])
+def test_config_errors(make, match):
+    with pytest.raises(ConfigError, match=match):
+        make()
+
+
+def test_config_round_trip_and_layers():
+    for name in V.PRESETS:
+        cfg = V.verifier_preset(name)
+        assert V.VerifierConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    assert ViTConfig(num_layers=24, select_layer=-2).num_used_layers == 23
+    assert ViTConfig(num_layers=24, select_layer=-1).num_used_layers == 24
+    assert ViTConfig(num_layers=24, select_layer=5).num_used_layers == 5
+    with pytest.raises(ConfigError, match="verifier config"):
+        V.VerifierConfig.from_dict({"vit": {"widht": 3}})
+
+
+def test_preprocess_images():
+    mean_colour = np.broadcast_to(np.round(np.asarray(CLIP_MEAN) * 255), (2, 20, 30, 3)).astype(np.uint8)
+    out = np.asarray(preprocess_images(mean_colour, 32))
+    assert out.shape == (2, 32, 32, 3) and out.dtype == np.float32
+    assert np.abs(out).max() < 0.02  # the mean colour (and the square padding) normalize to ~0
+    white = np.full((1, 32, 32, 3), 255, np.uint8)
+    np.testing.assert_allclose(np.asarray(preprocess_images(white, 32))[0, 0, 0],
+                               (1 - np.asarray(CLIP_MEAN)) / np.asarray([0.26862954, 0.26130258, 0.27577711]),
+                               rtol=1e-6)
