@@ -20,7 +20,7 @@ from data_pipeline.generate import PrefsConfig, generate
 from data_pipeline.loader import LoaderConfig, make_loader
 from rmjax.samplers import RandomSampler
 from rmjax.sharding import make_mesh
-from rmjax.train import MeshConfig, TrainConfig, build_state, make_train_step
+from rmjax.train import MeshConfig, OptimConfig, TrainConfig, build_state, make_train_step
 
 DRIVER = os.path.join(os.path.dirname(__file__), "toy_train_run.py")
 
@@ -123,17 +123,33 @@ def test_other_config_in_existing_run_is_exit_2(prefs, reference):
     assert proc.returncode == 2 and "another config" in proc.stderr and "alpha: 0.1 there vs 0.5 now" in proc.stderr
 
 
-def _one_step(prefs, devices, mesh_cfg):
-    cfg = TrainConfig(steps=10, groups_per_batch=8, mesh=mesh_cfg)
+def _one_step(prefs, devices, mesh_cfg, make_task=toy_reward.task, vocab=toy_reward.V, image_size=(8, 8)):
+    cfg = TrainConfig(steps=10, groups_per_batch=8, mesh=mesh_cfg, optim=OptimConfig(lr=1e-3, warmup_frac=0.0))
     mesh = make_mesh(*mesh_cfg.sizes(len(devices)), devices=devices)
-    task = toy_reward.task()
+    task = make_task()
     graphdef, state, shardings = build_state(task, cfg, mesh)
-    loader = LoaderConfig(prefs, groups_per_batch=8, image_size=(8, 8), vocab_size=toy_reward.V, seed=1,
+    loader = LoaderConfig(prefs, groups_per_batch=8, image_size=image_size, vocab_size=vocab, seed=1,
                           shuffle=False, process_index=0, process_count=1)
     batch = task.prepare(next(iter(make_loader(loader))))
     step, batch_sh = make_train_step(task, cfg, graphdef, shardings, mesh, batch)
     new_state, metrics = step(state, {k: jax.device_put(v, batch_sh[k]) for k, v in batch.items()})
     return new_state, jax.device_get(metrics)
+
+
+def test_sharded_verifier_step_equals_one_device(prefs):
+    """The tiny VLM verifier: a (2, 2, 2)-sharded step equals the one-device step."""
+    from experiments.verifier_cli import verifier_task
+    from rmjax.models.verifier import verifier_preset
+
+    model_cfg = verifier_preset("tiny")
+    kw = dict(make_task=lambda: verifier_task(model_cfg, 0), vocab=model_cfg.vocab_size,
+              image_size=(model_cfg.vit.image_size,) * 2)
+    one_state, one = _one_step(prefs, jax.devices()[:1], MeshConfig(1, 1, 1), **kw)
+    many_state, many = _one_step(prefs, jax.devices(), MeshConfig(2, 2, 2), **kw)
+    for key in ("loss", "grad_norm", "pairwise_accuracy"):
+        np.testing.assert_allclose(many[key], one[key], rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(nnx.to_pure_dict(many_state)), jax.tree.leaves(nnx.to_pure_dict(one_state))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
 
 
 def test_sharded_step_equals_one_device(prefs):
