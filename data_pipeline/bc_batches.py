@@ -22,7 +22,7 @@ from rmjax import actions, instructions as instr_lib
 from rmjax.actions import ActionStats
 from rmjax.errors import ConfigError, DataError
 from data_pipeline.images import decode_images
-from data_pipeline.rlds import ReaderConfig, SkipCounter, StepTuple, iter_tuples
+from data_pipeline.rlds import ReaderConfig, SkipCounter, StepTuple, iter_tuples, seeded_shuffle
 
 # Any vocabulary larger than the 256 action tokens gives the same bins: d = V - token(V).
 _NOMINAL_VOCAB = actions.NUM_BINS + 1
@@ -48,17 +48,6 @@ def _endless_tuples(cfg: ReaderConfig, stats: ActionStats, skips: SkipCounter | 
         epoch += 1
 
 
-def _shuffled(items: Iterator, buffer: int, rng: np.random.Generator) -> Iterator:
-    pool = []
-    for item in items:
-        if len(pool) < buffer:
-            pool.append(item)
-            continue
-        j = int(rng.integers(buffer))
-        yield pool[j]
-        pool[j] = item
-
-
 def bc_batches(cfg: ReaderConfig, stats: ActionStats, batch_size: int,
                max_instruction_len: int = instr_lib.DEFAULT_MAX_LEN, shuffle_buffer: int = 1024,
                skips: SkipCounter | None = None) -> Iterator[dict[str, np.ndarray]]:
@@ -73,7 +62,7 @@ def bc_batches(cfg: ReaderConfig, stats: ActionStats, batch_size: int,
         raise ConfigError(f"shuffle_buffer must be >= 1, got {shuffle_buffer}")
     stream = _endless_tuples(cfg, stats, skips)
     if cfg.shuffle:
-        stream = _shuffled(stream, shuffle_buffer, np.random.default_rng([cfg.seed, 0xBC]))
+        stream = seeded_shuffle(stream, shuffle_buffer, [cfg.seed, 0xBC])
     while True:
         chunk = [next(stream) for _ in range(batch_size)]
         yield {

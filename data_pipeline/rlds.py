@@ -304,8 +304,9 @@ def _check_episode(steps: dict, index: int, cfg: ReaderConfig, source: str) -> E
                    actions=arrays["action"], instructions=instructions, truncated=not bool(is_last[-1]))
 
 
-def _seeded_shuffle(items: Iterator, buffer: int, seed: list[int]) -> Iterator:
-    """A shuffle buffer driven by numpy's seeded generator, so the order depends on the seed alone."""
+def seeded_shuffle(items: Iterator, buffer: int, seed: list[int]) -> Iterator:
+    """A shuffle buffer driven by numpy's seeded generator, so the order depends on the seed alone
+    (works on endless streams too: the final flush is then never reached)."""
     rng = np.random.default_rng(seed)
     pool = []
     for item in items:
@@ -345,7 +346,7 @@ def iter_episodes(cfg: ReaderConfig, skips: SkipCounter | None = None,
     episodes = checked()
     if cfg.shuffle:
         # Each process shuffles its own slice; the seed is shared, the stream differs per slice.
-        episodes = _seeded_shuffle(episodes, cfg.shuffle_buffer, [cfg.seed, index])
+        episodes = seeded_shuffle(episodes, cfg.shuffle_buffer, [cfg.seed, index])
     yield from episodes
 
 
