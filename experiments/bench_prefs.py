@@ -97,7 +97,7 @@ def main(argv=None) -> int:
     machine = {"platform": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
                "host": f"{platform.machine()}, {os.cpu_count()} cores"}
     hours_20m = 20e6 / device["comparisons_per_s"] / 3600
-    print(f"| path | groups/s | comparisons/s | 20M comparisons would take |")
+    print("| path | groups/s | comparisons/s | 20M comparisons would take |")
     print("| --- | --- | --- | --- |")
     print(f"| device (sample N={args.n} + k-means K={args.k}, batch {args.batch_size}) | {device['groups_per_s']:.0f} | "
           f"{device['comparisons_per_s']:.0f} | {hours_20m:.2f} h |")

@@ -115,6 +115,8 @@ def main(argv=None) -> int:
                    "mfu": flops / dt / (args.peak_tflops * 1e12), "loss": loss}
             rows.append(row)
             print(json.dumps(row), file=sys.stderr)
+            with open(args.out, "w") as f:  # after every row: a later out-of-memory keeps what ran
+                json.dump({"args": vars(args), "devices": [str(d) for d in jax.devices()], "rows": rows}, f, indent=2)
             del step, state, model
     print("| preset | mode | params | step (ms) | comparisons/s | TFLOP/step | MFU |")
     print("| --- | --- | --- | --- | --- | --- | --- |")

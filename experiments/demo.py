@@ -9,7 +9,6 @@ Outputs go to `runs/demo/` (resolved config, summary JSON, report).
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import sys
 

@@ -15,7 +15,6 @@ and `OUT/config.json`.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import sys
 from typing import Callable, Sequence

@@ -136,7 +136,11 @@ class Checkpointer:
         for name, target in targets.items():
             check_shapes(name, self._saved_shapes(step, name), _shapes(_to_tree(target)), where)
             tree = _to_tree(target)
-            abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), tree)
+            # Restore onto this process's first device unless the target says where: a checkpoint
+            # written on another machine (CPU here, GPU there) records a sharding that cannot apply.
+            here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+            abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype,
+                                                                   sharding=getattr(x, "sharding", None) or here), tree)
             args[name] = ocp.args.StandardRestore(abstract)
         restored = self._manager.restore(step, args=ocp.args.Composite(**args))
         out = {}

@@ -18,8 +18,7 @@ from data_pipeline.generate import PrefsConfig, generate, summarize_prefs
 from data_pipeline.loader import LoaderConfig, make_loader
 from data_pipeline.rlds_writer import bridge_features, make_episode, write_rlds
 from experiments import cli
-from rmjax.actions import BRIDGE_V2_STATS, normalize
-from rmjax.errors import ConfigError
+from rmjax.actions import BRIDGE_V2_STATS
 from rmjax.samplers import RandomSampler
 
 V = 32000

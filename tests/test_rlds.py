@@ -10,7 +10,7 @@ from data_pipeline.rlds import ReaderConfig, SkipCounter
 from data_pipeline.rlds_writer import bridge_features, make_episode, write_rlds
 from data_pipeline.summary import summarize
 from experiments import cli
-from rmjax.actions import BRIDGE_V2_STATS, ActionStats, normalize
+from rmjax.actions import BRIDGE_V2_STATS, normalize
 from rmjax.errors import ConfigError, DataError
 
 

@@ -1,7 +1,6 @@
 """Scaling-law sweep: best-of-k, the power-law fit, bootstrap intervals, and the command's outputs."""
 
 import json
-import os
 
 import numpy as np
 import pytest

@@ -4,7 +4,6 @@ mechanics (resume, signals, sharding) quickly; the real verifier has its own tes
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 

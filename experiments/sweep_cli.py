@@ -1,0 +1,63 @@
+"""`rmjax sweep scaling`: inference-time scaling laws."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+def _cmd_sweep_scaling(args: argparse.Namespace) -> int:
+    from experiments.scaling_law import SweepConfig, main_sweep
+    from rmjax.samplers import GaussianSampler, RandomSampler
+
+    cfg = SweepConfig(data_dir=os.path.abspath(args.data_dir), policies=tuple(os.path.abspath(p) for p in args.policy),
+                      samplers=tuple(s.strip() for s in args.samplers.split(",") if s.strip()), tuples=args.tuples,
+                      max_samples=args.max_samples, temperature=args.temperature, gaussian_base=args.gaussian_base,
+                      chunk=args.chunk, batch=args.batch, bootstrap=args.bootstrap, seed=args.seed, split=args.split)
+
+    def make_sampler(name, policy, stats):
+        if name == "random":
+            return RandomSampler(stats)
+        from rmjax.policy_io import load_policy
+
+        base = load_policy(policy)
+        return GaussianSampler(base, num_base=cfg.gaussian_base) if name == "gaussian" else base
+
+    image_size = lambda sampler: getattr(getattr(sampler, "base", sampler), "image_size", None)
+    payload = main_sweep(cfg, args.out, make_sampler, image_size, progress=not args.no_progress and sys.stderr.isatty())
+    summary = {label: {"b": r["fit"]["b"], "r2": r["fit"]["r2"], "nrmse_k1": r["nrmse"][0], "nrmse_max": r["nrmse"][-1]}
+               for label, r in payload["samplers"].items()}
+    print(json.dumps({"out": args.out, "tuples": payload["tuples"], "curves": summary}))
+    return 0
+
+
+def register(groups) -> None:
+    sweep = groups.add_parser("sweep", help="scaling-law sweeps", description="Scaling-law sweeps with power-law fits.")
+    cmds = sweep.add_subparsers(dest="cmd", metavar="SUBCOMMAND", required=True)
+    sc = cmds.add_parser(
+        "scaling", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        help="oracle best-of-k action error vs samples k, with power-law fits",
+        description=(
+            "For each tuple and sampler draw up to --max-samples actions; report the oracle best-of-k NRMSE on "
+            "k = 1, 2, 4, ..., max (nested prefixes of one sample set: monotone curves) with 95%% bootstrap "
+            "intervals over tuples, and fit log e = log a + b log k. Writes OUT/scaling.json, scaling.png, "
+            "report.md and config.json."))
+    sc.add_argument("--data-dir", required=True, help="Bridge-format RLDS dataset folder")
+    sc.add_argument("--policy", action="append", default=[],
+                    help="policy run directory; repeat for several policies (the cross-policy figure)")
+    sc.add_argument("--samplers", default="random,policy,gaussian",
+                    help="comma-separated: random (uniform tokens), policy (samples at --temperature), gaussian "
+                         "(fitted on --gaussian-base policy samples)")
+    sc.add_argument("--tuples", type=int, default=1000, help="tuples, spread over episodes")
+    sc.add_argument("--max-samples", type=int, default=10000, help="largest k")
+    sc.add_argument("--temperature", type=float, default=1.0, help="policy sampling temperature")
+    sc.add_argument("--gaussian-base", type=int, default=4, help="policy samples the Gaussian is fitted on")
+    sc.add_argument("--chunk", type=int, default=1000, help="samples per device call (memory bound)")
+    sc.add_argument("--batch", type=int, default=50, help="tuples per device call")
+    sc.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the intervals")
+    sc.add_argument("--seed", type=int, default=0, help="seed for tuple choice and sampling")
+    sc.add_argument("--split", default="train", help="dataset split")
+    sc.add_argument("--out", required=True, help="output folder")
+    sc.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
+    sc.set_defaults(func=_cmd_sweep_scaling)

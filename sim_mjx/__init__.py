@@ -1,0 +1,6 @@
+"""sim_mjx: vectorized WidowX 250 S tabletop tasks in MJX.
+
+`scene` writes the MJCF, `tasks` holds the four SIMPLER-style tasks, `control` turns 7-dim Bridge
+actions into joint targets (damped-least-squares IK), `env` is the batched pure reset/step/success
+API, and `expert` holds the scripted experts that produce demonstrations.
+"""
