@@ -22,6 +22,7 @@ import numpy as np
 from mujoco import mjx
 
 from sim_mjx import control, scene
+from sim_mjx import render as render_lib
 from sim_mjx import tasks as tasks_lib
 
 HOME_EE_POS = (0.20, 0.0, 0.15)
@@ -71,6 +72,7 @@ class JittedEnv(NamedTuple):
     step: Callable[[EnvState, jax.Array], EnvState]
     observation: Callable[[EnvState], jax.Array]
     success: Callable[[EnvState], jax.Array]
+    render: Callable[[EnvState], jax.Array]
 
 
 class Env:
@@ -96,7 +98,13 @@ class Env:
     def jit(self) -> "JittedEnv":
         """This env's functions under jax.jit, compiled once per env and shared by every caller."""
         return JittedEnv(jax.jit(self.reset, static_argnums=1), jax.jit(self.step),
-                         jax.jit(self.observation), jax.jit(self.success))
+                         jax.jit(self.observation), jax.jit(self.success), jax.jit(self.render))
+
+    @functools.cached_property
+    def render_spec(self) -> render_lib.RenderSpec:
+        """The ray-caster's constants for the primary camera at `config.image_size` (built once)."""
+        size = self.config.image_size
+        return render_lib.make_spec(self.mj_model, scene.CAMERA_NAME, size, size)
 
     @property
     def instruction(self) -> str:
@@ -125,8 +133,9 @@ class Env:
         mocap_pos = d.mocap_pos.at[self._tgt_mocap].set(jnp.concatenate([tgt_xy, jnp.zeros(1)]))
         ctrl = jnp.concatenate([jnp.asarray(self.home_q), jnp.array([scene.FINGER_OPEN])])
         d = d.replace(qpos=qpos, mocap_pos=mocap_pos, ctrl=ctrl)
-        # Kinematics is all a reset needs: velocities are zero and the first step runs the full forward.
-        d = mjx.kinematics(self.model, d)
+        # Kinematics (and camera poses, for the first image) is all a reset needs: velocities are
+        # zero and the first step runs the full forward.
+        d = mjx.camlight(self.model, mjx.kinematics(self.model, d))
         pos, mat = control.ee_pose(self.model, d, idx)
         return EnvState(d, pos, mat, jnp.asarray(self.home_q, jnp.float32), jnp.ones(()),
                         jnp.zeros((), jnp.int32))
@@ -167,9 +176,8 @@ class Env:
         return jax.vmap(one)(state.data)
 
     def observe(self, state: EnvState) -> dict:
-        """Bridge-style observation: {"state": [B, 7], "instruction": str}. The primary camera image
-        joins as "image" once `render` is wired."""
-        return {"state": self.jit.observation(state), "instruction": self.instruction}
+        """Bridge-style observation: {"image": uint8 [B, H, W, 3], "state": [B, 7], "instruction": str}."""
+        return {"image": self.jit.render(state), "state": self.jit.observation(state), "instruction": self.instruction}
 
     def source_pose(self, state: EnvState):
         """Source object position [B, 3] and rotation [B, 3, 3]."""
@@ -188,13 +196,16 @@ class Env:
                                     d.xpos[:, self._tgt_body], opening)
 
     def render(self, state: EnvState) -> jax.Array:
-        """images [B, H, W, 3] uint8 from the "primary" camera: to be wired to `sim_mjx.render`."""
-        raise NotImplementedError(
-            "Env.render: hook up sim_mjx.render (the JAX ray-caster) here; the camera is "
-            f"scene.CAMERA_NAME={scene.CAMERA_NAME!r}, the size config.image_size.")
+        """images uint8 `[B, H, W, 3]` from the "primary" camera, by the JAX ray-caster."""
+        return render_lib.render_data(self.render_spec, state.data)[0]
+
+
+def make_env(task: str, **overrides) -> Env:
+    """Cached Env per resolved config, so tests and scripts share compiled models (overrides equal
+    to the defaults hit the same cache entry)."""
+    return _env_for(EnvConfig(task=task, **overrides))
 
 
 @functools.lru_cache(maxsize=None)
-def make_env(task: str, **overrides) -> Env:
-    """Cached Env per (task, config overrides), so tests and scripts share compiled models."""
-    return Env(EnvConfig(task=task, **overrides))
+def _env_for(config: EnvConfig) -> Env:
+    return Env(config)

@@ -141,7 +141,7 @@ def act(env: env_lib.Env, es: ExpertState, state: env_lib.EnvState,
 
 
 @functools.lru_cache(maxsize=None)
-def _jitted(env: env_lib.Env, config: ExpertConfig):
+def jitted(env: env_lib.Env, config: ExpertConfig):
     return (jax.jit(functools.partial(init, env, config=config), static_argnums=1),
             jax.jit(functools.partial(act, env, config=config)))
 
@@ -154,7 +154,7 @@ def run_episodes(env: env_lib.Env, key: jax.Array, batch_size: int, steps: int |
     success bool [B]). The loop is Python over jitted reset/step/act, which share their compiled code
     with every other caller of the same env (a lax.scan would compile the physics a second time).
     """
-    expert_init, expert_act = _jitted(env, config)
+    expert_init, expert_act = jitted(env, config)
     k_env, k_exp = jax.random.split(key)
     state = env.jit.reset(k_env, batch_size)
     es = expert_init(k_exp, batch_size)

@@ -1,0 +1,81 @@
+"""Scripted-expert demonstrations exported as Bridge-format RLDS (`rmjax sim demos`).
+
+Each episode is one env of a batch run by the task's expert for the env's horizon: per step the
+primary camera image (the JAX ray-caster), the 7-dim end-effector state, the applied 7-dim Bridge
+action and the task's instruction. Only successful episodes are kept, as in a demonstration
+dataset; batches are run until `episodes` successes are in hand (or `max_attempts` x as many
+episodes were tried, which is an error). The result is read by `data_pipeline` exactly like
+real Bridge V2.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Iterator, Sequence
+
+import jax
+import numpy as np
+
+from rmjax.errors import ConfigError, DataError
+from data_pipeline.rlds_writer import bridge_features, make_episode, write_rlds
+from sim_mjx import expert as expert_lib
+from sim_mjx import tasks as tasks_lib
+from sim_mjx.env import make_env
+
+
+def rollout(task: str, key: jax.Array, batch_size: int, image_size: int, steps: int | None = None) -> dict:
+    """One batch of expert episodes with images: numpy images `[T, B, H, W, 3]`, states `[T, B, 7]`,
+    actions `[T, B, 7]`, success `[B]`."""
+    env = make_env(task, image_size=image_size)
+    init, act = expert_lib.jitted(env, expert_lib.ExpertConfig())
+    k_env, k_exp = jax.random.split(key)
+    state = env.jit.reset(k_env, batch_size)
+    es = init(k_exp, batch_size)
+    images, states, actions = [], [], []
+    for _ in range(steps or env.config.max_episode_steps):
+        images.append(np.asarray(env.jit.render(state)))
+        states.append(np.asarray(env.jit.observation(state)))
+        action, es = act(es, state)
+        actions.append(np.asarray(action))
+        state = env.jit.step(state, action)
+    return {"images": np.stack(images), "states": np.stack(states), "actions": np.stack(actions),
+            "success": np.asarray(env.jit.success(state)), "instruction": env.instruction}
+
+
+def demo_episodes(task: str, episodes: int, seed: int = 0, image_size: int = 64, batch_size: int = 8,
+                  max_attempts: int = 4, progress: bool = False) -> Iterator[dict]:
+    """`episodes` successful expert episodes of `task`, as `rlds_writer.make_episode` dicts."""
+    kept = tried = batch = 0
+    while kept < episodes:
+        if tried >= max_attempts * episodes:
+            raise DataError(f"the {task} expert succeeded in only {kept} of {tried} episodes; "
+                            f"wanted {episodes}", feature="success")
+        roll = rollout(task, jax.random.fold_in(jax.random.key(seed), batch), batch_size, image_size)
+        for b in np.flatnonzero(roll["success"]):
+            if kept == episodes:
+                break
+            yield make_episode(images={"image_0": roll["images"][:, b]}, states=roll["states"][:, b],
+                               actions=roll["actions"][:, b], instruction=roll["instruction"], episode_id=kept,
+                               file_path=f"sim_mjx/{task}/seed{seed}/batch{batch}/env{b}")
+            kept += 1
+        tried += batch_size
+        batch += 1
+        if progress:
+            print(f"sim demos {task}: {kept}/{episodes} kept of {tried} run", file=sys.stderr)
+
+
+def export_demos(tasks: Sequence[str], episodes: int, out: str, image_size: int = 64, seed: int = 0,
+                 batch_size: int = 8, progress: bool = False) -> str:
+    """Write `episodes` demos per task into one dataset `out/bridge_dataset/1.0.0` (split `train`)."""
+    unknown = [t for t in tasks if t not in tasks_lib.TASKS]
+    if unknown:
+        raise ConfigError(f"unknown tasks {unknown}; choose from {sorted(tasks_lib.TASKS)} or 'all'")
+    if episodes < 1 or image_size < 8:
+        raise ConfigError(f"need episodes >= 1 and image_size >= 8, got {episodes} and {image_size}")
+
+    def all_episodes():
+        for i, task in enumerate(tasks):
+            yield from demo_episodes(task, episodes, seed + 1000 * i, image_size, min(batch_size, episodes),
+                                     progress=progress)
+
+    return write_rlds(out, {"train": all_episodes()}, bridge_features((image_size, image_size)))
