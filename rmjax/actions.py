@@ -174,10 +174,14 @@ def decode(token_ids, vocab_size: int, stats: ActionStats = BRIDGE_V2_STATS):
 
 
 def nrmse_scale(stats: ActionStats = BRIDGE_V2_STATS) -> np.ndarray:
-    """The per-dim divisor of NRMSE, `[7]`: q99 - q01 for dims 0..5 and 1 for the gripper."""
+    """The per-dim divisor of NRMSE, `[7]`: q99 - q01 for dims 0..5 and 1 for the gripper.
+
+    A dim that never varies in the data (q01 == q99, e.g. roll and pitch of a scripted expert)
+    would make the formula 0/0; such a dim is measured in raw units instead (divisor 1).
+    """
     scale = stats.q99 - stats.q01
     scale = np.concatenate([scale[:NUM_NORMALIZED], np.ones(ACTION_DIM - NUM_NORMALIZED)])
-    return scale
+    return np.where(scale > 0, scale, 1.0)
 
 
 def nrmse(actions, reference, stats: ActionStats = BRIDGE_V2_STATS):

@@ -139,3 +139,13 @@ def test_bad_stats_are_config_errors(bad):
 def test_wrong_action_width_is_rejected():
     with pytest.raises(ValueError, match="last dimension of 7"):
         actions.normalize(np.zeros((2, 6)))
+
+
+def test_nrmse_of_a_constant_dim_is_finite():
+    q01 = np.array([-0.01, -0.01, -0.01, 0.0, 0.0, -0.2, 0.0])
+    q99 = np.array([0.01, 0.01, 0.01, 0.0, 0.0, 0.2, 1.0])  # roll and pitch never vary
+    stats = ActionStats(mean=np.zeros(7), std=np.zeros(7), min=q01, max=q99, q01=q01, q99=q99)
+    a = np.array([0.01, 0, 0, 0, 0, 0, 1.0])
+    assert actions.nrmse(a, a, stats) == 0.0
+    assert actions.nrmse(a, np.zeros(7), stats) == pytest.approx(np.sqrt((0.5 ** 2 + 1) / 7))
+    assert np.isfinite(actions.nrmse(np.array([0, 0, 0, 0.3, 0, 0, 0.0]), np.zeros(7), stats))
