@@ -44,6 +44,9 @@ class LoaderConfig:
     worker_count: int = 0  # grain worker processes; 0 decodes in the calling process
     process_index: int | None = None  # None: grain's ShardByJaxProcess
     process_count: int | None = None
+    # Where the action statistics for tokens come from (default: prefs_dir). A held-out set must be
+    # tokenized like the training set, so its loader points here at the training preferences.
+    stats_dir: str | None = None
 
     def __post_init__(self):
         if self.groups_per_batch < 1:
@@ -91,6 +94,6 @@ def make_loader(cfg: LoaderConfig) -> grain.DataLoader:
         shard_options = grain.sharding.ShardOptions(cfg.process_index, cfg.process_count, drop_remainder=False)
     sampler = grain.samplers.IndexSampler(len(source), shard_options=shard_options, shuffle=cfg.shuffle,
                                           num_epochs=cfg.num_epochs, seed=cfg.seed)
-    ops = [ParseGroup(cfg.image_size, load_stats(cfg.prefs_dir), cfg.vocab_size),
+    ops = [ParseGroup(cfg.image_size, load_stats(cfg.stats_dir or cfg.prefs_dir), cfg.vocab_size),
            grain.transforms.Batch(cfg.groups_per_batch, drop_remainder=cfg.drop_remainder)]
     return grain.DataLoader(data_source=source, sampler=sampler, operations=ops, worker_count=cfg.worker_count)

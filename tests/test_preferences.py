@@ -1,6 +1,7 @@
 """Clustering, groups, sharded resumable generation and the grouped loader."""
 
 import hashlib
+import shutil
 import json
 import os
 import signal
@@ -293,3 +294,21 @@ def test_loader_under_jax_distributed_shards_by_process(debug_prefs, tmp_path):
     a, b = ({tuple(x) for x in p["seen"]} for p in parts)
     assert not a & b and len(a) + len(b) == 250
     assert a | b == {(e, s) for e in range(25) for s in range(10)}
+
+
+def test_held_out_loader_tokenizes_with_the_training_statistics(debug_prefs, tmp_path):
+    """A held-out folder has its own stats.json; its loader must use the training set's instead."""
+    from rmjax.actions import ActionStats, encode
+
+    other = tmp_path / "other"
+    shutil.copytree(debug_prefs, other)
+    q01, q99 = np.full(7, -1.0), np.full(7, 1.0)
+    shifted = ActionStats(mean=np.zeros(7), std=np.ones(7), min=q01, max=q99, q01=q01, q99=q99)
+    (other / shards.STATS_FILE).write_text(json.dumps(shifted.to_dict()))
+    base = dict(groups_per_batch=2, image_size=(8, 8), shuffle=False, process_index=0, process_count=1)
+    own = next(iter(make_loader(LoaderConfig(str(other), **base))))
+    np.testing.assert_array_equal(own["action_tokens"], encode(own["actions"], V, shifted))
+    from data_pipeline.loader import load_stats
+
+    trained = next(iter(make_loader(LoaderConfig(str(other), stats_dir=debug_prefs, **base))))
+    np.testing.assert_array_equal(trained["action_tokens"], encode(trained["actions"], V, load_stats(debug_prefs)))
