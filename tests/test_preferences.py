@@ -277,18 +277,10 @@ def test_generation_with_a_trained_base_policy(bridge_debug_dir, tmp_path, capsy
 
 def test_loader_under_jax_distributed_shards_by_process(debug_prefs, tmp_path):
     """Two real jax.distributed processes: grain's ShardByJaxProcess gives each a disjoint half."""
-    import socket
+    from processes import run_distributed
 
     script = os.path.join(os.path.dirname(__file__), "distributed_loader.py")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = str(s.getsockname()[1])
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    procs = [subprocess.Popen([sys.executable, script, str(i), port, debug_prefs, str(tmp_path / f"{i}.json")],
-                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for i in range(2)]
-    for p in procs:
-        _, err = p.communicate(timeout=300)
-        assert p.returncode == 0, err[-2000:]
+    run_distributed(script, [[str(i), "{port}", debug_prefs, str(tmp_path / f"{i}.json")] for i in range(2)])
     parts = [json.load(open(tmp_path / f"{i}.json")) for i in range(2)]
     assert [p["process"] for p in parts] == [0, 1] and all(p["count"] == 2 for p in parts)
     a, b = ({tuple(x) for x in p["seen"]} for p in parts)

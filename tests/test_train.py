@@ -172,21 +172,12 @@ def test_sharded_step_equals_one_device(prefs):
 def test_two_processes_match_one(prefs, tmp_path):
     """Two CPU processes under jax.distributed (4 devices each) == one process with 8 devices."""
     import json
-    import socket
+
+    from processes import run_distributed
 
     script = os.path.join(os.path.dirname(__file__), "distributed_step.py")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = str(s.getsockname()[1])
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    procs = [subprocess.Popen([sys.executable, script, str(i), "2", port, prefs, str(tmp_path / "two.json")], env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for i in range(2)]
-    for p in procs:
-        _, err = p.communicate(timeout=300)
-        assert p.returncode == 0, err[-2000:]
-    one = subprocess.run([sys.executable, script, "0", "1", port, prefs, str(tmp_path / "one.json")], env=env,
-                         capture_output=True, text=True, timeout=300)
-    assert one.returncode == 0, one.stderr[-2000:]
+    run_distributed(script, [[str(i), "2", "{port}", prefs, str(tmp_path / "two.json")] for i in range(2)])
+    run_distributed(script, [["0", "1", "{port}", prefs, str(tmp_path / "one.json")]])
     two, single = json.load(open(tmp_path / "two.json")), json.load(open(tmp_path / "one.json"))
     for key in ("loss", "grad_norm", "pairwise_accuracy", "pairs"):
         np.testing.assert_allclose(two[key], single[key], rtol=1e-5)

@@ -1,0 +1,21 @@
+"""Running a test script as several cooperating local processes (jax.distributed over loopback)."""
+
+import os
+import socket
+import subprocess
+import sys
+
+
+def run_distributed(script: str, args_for: list[list[str]], timeout: float = 300) -> None:
+    """Start `script` once per argument list, with `{port}` in the arguments replaced by a free
+    loopback port for the coordinator; assert every process exits 0. XLA_FLAGS is left to the
+    script (each process sets its own simulated device count)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = str(s.getsockname()[1])
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    procs = [subprocess.Popen([sys.executable, script] + [a.replace("{port}", port) for a in args], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for args in args_for]
+    for p in procs:
+        _, err = p.communicate(timeout=timeout)
+        assert p.returncode == 0, err[-2000:]
