@@ -1,8 +1,9 @@
-"""`make demo`: the stages of rmjax that exist so far, run end to end on the embedded data.
+"""`make demo`: the data stage of rmjax on the real Bridge V2 debug episodes.
 
-Today that is the data stage: validate the real Bridge V2 debug episodes (when the shared folder
-is present), cache their action statistics next to the run's outputs, and stream a few
-`(s, a*, I)` tuples with their action tokens. Stages not built yet are listed, not faked.
+It validates the debug episodes (when the shared folder is present), caches their action
+statistics next to the run's outputs, and streams a few `(s, a*, I)` tuples with their action
+tokens. The full flow (sim demos -> policy -> preferences -> verifier -> reports) as one demo is
+issue 7's; its stages run one by one today with the commands in README.md and BENCHMARKS.md.
 Outputs go to `runs/demo/` (resolved config, summary JSON, report).
 """
 
@@ -21,17 +22,16 @@ from rmjax.fileio import atomic_write_json, atomic_write_text
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEBUG_SET = os.path.join(HERE, "..", "..", "shared", "data", "bridge_debug", "bridge_dataset", "1.0.0")
-NOT_BUILT = ["sim_mjx demos (issue 3)", "base policy + preference generation (issue 4)",
-             "verifier training (issue 5)", "RoboMonkey selection + closed loop (issue 6)",
-             "scaling sweeps and reports (issue 7)"]
+NOT_BUILT = ["closed-loop evaluation and latency tables (issue 6)", "verifier reports, data scaling and the "
+             "one-command end-to-end demo (issue 7)", "LLaVA / RoboMonkey checkpoint import (issue 8)"]
 VOCAB = 32000  # LLaMA's text vocabulary: action tokens are ids 31744..31999
 
 
 def main(out: str = os.path.join("runs", "demo")) -> int:
     data_dir = os.path.abspath(os.environ.get("RMJAX_DEMO_DATA", DEBUG_SET))
     if not os.path.isdir(data_dir):
-        print(f"demo: no dataset at {data_dir}; set RMJAX_DEMO_DATA to a Bridge-format RLDS folder. "
-              f"(The sim_mjx demo source is not built yet.)", file=sys.stderr)
+        print(f"demo: no dataset at {data_dir}; set RMJAX_DEMO_DATA to a Bridge-format RLDS folder "
+              f"(e.g. one written by 'rmjax sim demos').", file=sys.stderr)
         return EXIT_USER_ERROR
     os.makedirs(out, exist_ok=True)
     cfg = ReaderConfig(data_dir=data_dir, split="train", image_size=(224, 224), process_index=0, process_count=1)
