@@ -391,3 +391,26 @@ def resolved(train_cfg: TrainConfig, **others) -> dict:
     out = {"train": config_lib.to_dict(train_cfg)}
     out.update({k: (config_lib.to_dict(v) if dataclasses.is_dataclass(v) else v) for k, v in others.items()})
     return out
+
+
+def load_trained(task: Task, cfg: TrainConfig, run_dir: str, devices=None) -> nnx.Module:
+    """The model of `run_dir`'s newest readable checkpoint (written by `fit` with `cfg`), for inference."""
+    devices = list(jax.devices() if devices is None else devices)[:1]
+    mesh = make_mesh(1, 1, 1, devices=devices)
+    graphdef, state, _ = build_state(task, cfg, mesh)
+    folder = os.path.join(os.path.abspath(run_dir), "checkpoints")
+    if not os.path.isdir(folder):
+        raise ConfigError(f"{run_dir!r} has no checkpoints (train one with 'rmjax verifier train')")
+    manager = ocp.CheckpointManager(folder)
+    try:
+        for step in sorted(manager.all_steps(), reverse=True):
+            try:
+                restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(state)))
+                model, _ = nnx.merge(graphdef, restored["state"])
+                return model
+            except Exception as e:  # same policy as `Run.restore_latest`, without moving anything
+                print(f"rmjax: warning: checkpoint {step} in {run_dir} cannot be restored ({type(e).__name__}); "
+                      f"trying the one before", file=sys.stderr)
+    finally:
+        manager.close()
+    raise ConfigError(f"{run_dir!r} holds no readable checkpoint")

@@ -1,0 +1,186 @@
+"""Closed-loop evaluation in sim_mjx: every selector on the same seeded initial states, all envs at once.
+
+    rmjax eval sim --task TASK|all --policy RUN [--verifier RUN] --selectors greedy,robomonkey,...
+        --envs 64 --seed S --out OUT
+
+writes `OUT/metrics.json` (per task and selector: episodes, successes, success rate with a 95%
+Wilson interval, mean steps), `OUT/report.md` with a table and `OUT/success.png`, and the resolved
+`OUT/config.json`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from rmjax import actions
+from rmjax.errors import ConfigError
+from rmjax.fileio import atomic_write_json, atomic_write_text
+from rmjax.instructions import encode_instructions
+
+SELECTORS = ("greedy", "sample", "robomonkey", "sample-verify", "majority", "random")
+NEEDS_VERIFIER = ("robomonkey", "sample-verify")
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    tasks: tuple[str, ...]
+    policy: str
+    verifier: str | None = None
+    selectors: tuple[str, ...] = ("greedy", "robomonkey")
+    envs: int = 64
+    seed: int = 0
+    num_samples: int = 5  # N̂
+    num_candidates: int = 16  # K̂
+    temperature: float = 1.0
+    horizon: int | None = None  # None: the env's episode length
+
+    def __post_init__(self):
+        from sim_mjx.tasks import TASKS
+
+        unknown = [t for t in self.tasks if t not in TASKS]
+        if unknown:
+            raise ConfigError(f"unknown tasks {unknown}; choose from {sorted(TASKS)} or all")
+        bad = [s for s in self.selectors if s not in SELECTORS]
+        if bad:
+            raise ConfigError(f"unknown selectors {bad}; available: {SELECTORS} (the sim oracle is not built yet)")
+        if any(s in NEEDS_VERIFIER for s in self.selectors) and not self.verifier:
+            raise ConfigError(f"selectors {[s for s in self.selectors if s in NEEDS_VERIFIER]} need --verifier RUN")
+        if self.num_candidates < 1 or self.num_samples < 2 or self.envs < 1:
+            raise ConfigError("need --k-candidates >= 1, --n-samples >= 2 and --envs >= 1")
+
+
+def verifier_scorer(run_dir: str, stats, instruction: str):
+    """score_fn(obs, instructions, candidates [B, K, 7]) -> rewards [B, K] from a verifier run."""
+    from experiments.verifier_cli import verifier_task
+    from rmjax import config as config_lib
+    from rmjax.models.verifier import VerifierConfig, prompt_builder
+    from rmjax.train import TrainConfig, load_trained
+
+    with open(os.path.join(run_dir, "config.json")) as f:
+        resolved = json.load(f)
+    model_cfg = VerifierConfig.from_dict(resolved["model"])
+    train_cfg = config_lib.from_dict(TrainConfig, resolved["train"])
+    model = load_trained(verifier_task(model_cfg, train_cfg.seed), train_cfg, run_dir)
+    vocab = model_cfg.vocab_size
+    one = prompt_builder(model_cfg.tokenizer, vocab)([instruction])
+    graphdef, state = nnx.split(model)
+
+    def score(obs, instructions, candidates):
+        from rmjax.prompt import PromptBatch
+
+        b = candidates.shape[0]
+        prompt = PromptBatch(jnp.broadcast_to(one.prefix_ids, (b,) + one.prefix_ids.shape[1:]),
+                             jnp.broadcast_to(one.prefix_mask, (b,) + one.prefix_mask.shape[1:]),
+                             one.suffix_ids, one.image_index)
+        return nnx.merge(graphdef, state)(obs["image"], prompt, actions.encode(candidates, vocab, stats))
+
+    return score
+
+
+def make_selector(name: str, policy, score_fn, stats, cfg: EvalConfig):
+    from rmjax import select
+
+    if name == "greedy":
+        return select.Greedy(policy)
+    if name == "sample":
+        return select.RandomChoice(policy, num_samples=1, temperature=cfg.temperature)  # one sample at T
+    if name == "robomonkey":
+        return select.RoboMonkey(policy, score_fn, stats, cfg.num_samples, cfg.num_candidates, cfg.temperature)
+    if name == "sample-verify":
+        return select.SampleAndVerify(policy, score_fn, cfg.num_candidates, cfg.temperature)
+    if name == "majority":
+        return select.MajorityVote(policy, cfg.num_candidates, cfg.temperature)
+    return select.RandomChoice(policy, cfg.num_candidates, cfg.temperature)
+
+
+def run_task(task: str, cfg: EvalConfig, policy, make_score) -> dict:
+    from sim_mjx.env import make_env
+
+    env = make_env(task, image_size=policy.image_size[0])
+    instr = jnp.asarray(encode_instructions([env.instruction] * cfg.envs, policy.instruction_len))
+    score_fn = make_score(env.instruction) if cfg.verifier else None
+    out = {}
+    for name in cfg.selectors:
+        selector = make_selector(name, policy, score_fn, policy.stats, cfg)
+        choose = jax.jit(lambda key, image, state: selector.select(key, {"image": image, "state": state}, instr))
+        state = env.jit.reset(jax.random.fold_in(jax.random.key(cfg.seed), 0), cfg.envs)  # same starts for all
+        key = jax.random.fold_in(jax.random.key(cfg.seed), 1)
+        horizon = cfg.horizon or env.config.max_episode_steps
+        for t in range(horizon):
+            action = choose(jax.random.fold_in(key, t), env.jit.render(state), env.jit.observation(state))
+            state = env.jit.step(state, action)
+        success = np.asarray(env.jit.success(state))
+        k = int(success.sum())
+        out[name] = {"episodes": cfg.envs, "successes": k, "success_rate": k / cfg.envs,
+                     "wilson_95": wilson(k, cfg.envs), "steps": horizon}
+        print(f"eval {task} {name}: {k}/{cfg.envs}", file=sys.stderr)
+    return out
+
+
+def plot(metrics: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(metrics)
+    selectors = list(next(iter(metrics.values())))
+    width = 0.8 / len(selectors)
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.6 * len(tasks) * len(selectors) / 2), 4.0))
+    for i, s in enumerate(selectors):
+        rates = [metrics[t][s]["success_rate"] for t in tasks]
+        lo = [r - metrics[t][s]["wilson_95"][0] for t, r in zip(tasks, rates)]
+        hi = [metrics[t][s]["wilson_95"][1] - r for t, r in zip(tasks, rates)]
+        ax.bar(np.arange(len(tasks)) + i * width, rates, width, yerr=[lo, hi], capsize=3, label=s)
+    ax.set_xticks(np.arange(len(tasks)) + width * (len(selectors) - 1) / 2)
+    ax.set_xticklabels([t.replace("_", " ") for t in tasks], fontsize=8)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("success rate (95% Wilson)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path + ".tmp.png", dpi=120)
+    plt.close(fig)
+    os.replace(path + ".tmp.png", path)
+
+
+def evaluate(cfg: EvalConfig, out: str) -> dict:
+    from rmjax.policy_io import load_policy
+
+    policy = load_policy(cfg.policy)
+    make_score = (lambda instruction: verifier_scorer(cfg.verifier, policy.stats, instruction)) if cfg.verifier else None
+    os.makedirs(out, exist_ok=True)
+    atomic_write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
+    metrics = {task: run_task(task, cfg, policy, make_score) for task in cfg.tasks}
+    atomic_write_json(os.path.join(out, "metrics.json"), metrics)
+    plot(metrics, os.path.join(out, "success.png"))
+    lines = ["# Closed-loop evaluation", "", f"Policy `{cfg.policy}`, verifier `{cfg.verifier}`, {cfg.envs} envs per "
+             f"task, seed {cfg.seed}, N̂={cfg.num_samples}, K̂={cfg.num_candidates}, T={cfg.temperature}.", "",
+             "| task | selector | successes | rate | 95% Wilson |", "| --- | --- | --- | --- | --- |"]
+    for task, per in metrics.items():
+        for name, m in per.items():
+            lo, hi = m["wilson_95"]
+            lines.append(f"| {task} | {name} | {m['successes']}/{m['episodes']} | {m['success_rate']:.3f} | "
+                         f"[{lo:.3f}, {hi:.3f}] |")
+    lines += ["", "![success](success.png)"]
+    atomic_write_text(os.path.join(out, "report.md"), "\n".join(lines) + "\n")
+    return metrics

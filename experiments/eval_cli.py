@@ -1,0 +1,46 @@
+"""`rmjax eval sim`: closed-loop success of test-time selectors in sim_mjx."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from experiments.closed_loop import EvalConfig, evaluate
+    from sim_mjx.tasks import TASKS
+
+    cfg = EvalConfig(tasks=tuple(sorted(TASKS)) if args.task == "all" else (args.task,),
+                     policy=os.path.abspath(args.policy),
+                     verifier=os.path.abspath(args.verifier) if args.verifier else None,
+                     selectors=tuple(s.strip() for s in args.selectors.split(",") if s.strip()), envs=args.envs,
+                     seed=args.seed, num_samples=args.n_samples, num_candidates=args.k_candidates,
+                     temperature=args.temperature, horizon=args.horizon)
+    metrics = evaluate(cfg, args.out)
+    print(json.dumps({t: {s: m["success_rate"] for s, m in per.items()} for t, per in metrics.items()}))
+    return 0
+
+
+def register(groups) -> None:
+    from experiments.closed_loop import SELECTORS
+
+    ev = groups.add_parser("eval", help="closed-loop evaluation", description="Closed-loop evaluation in sim_mjx.")
+    cmds = ev.add_subparsers(dest="cmd", metavar="SUBCOMMAND", required=True)
+    sim = cmds.add_parser(
+        "sim", formatter_class=argparse.ArgumentDefaultsHelpFormatter, help="success rate of each selector",
+        description=("Run every selector on the same seeded initial states, all envs in parallel, for the "
+                     "episode's horizon; success by SIMPLER's rule at the end. Writes OUT/metrics.json (95%% Wilson "
+                     "intervals), OUT/report.md, OUT/success.png and OUT/config.json."))
+    sim.add_argument("--task", required=True, help="task name or all")
+    sim.add_argument("--policy", required=True, help="base policy run directory")
+    sim.add_argument("--verifier", help="verifier run directory (needed by robomonkey and sample-verify)")
+    sim.add_argument("--selectors", default="greedy,robomonkey", help=f"comma-separated, from {', '.join(SELECTORS)}")
+    sim.add_argument("--envs", type=int, default=64, help="envs (episodes) per task and selector")
+    sim.add_argument("--seed", type=int, default=0, help="seed of the initial states and sampling")
+    sim.add_argument("--n-samples", type=int, default=5, help="N̂: policy samples per step (RoboMonkey's Gaussian fit)")
+    sim.add_argument("--k-candidates", type=int, default=16, help="K̂: candidates scored per step")
+    sim.add_argument("--temperature", type=float, default=1.0, help="policy sampling temperature T")
+    sim.add_argument("--horizon", type=int, help="control steps per episode (default: the task's)")
+    sim.add_argument("--out", required=True, help="output folder")
+    sim.set_defaults(func=_cmd_sim)
