@@ -2,5 +2,6 @@
 
 `scene` writes the MJCF, `tasks` holds the four SIMPLER-style tasks, `control` turns 7-dim Bridge
 actions into joint targets (damped-least-squares IK), `env` is the batched pure reset/step/success
-API, and `expert` holds the scripted experts that produce demonstrations.
+API, `render` the batched JAX ray-caster, `expert` the scripted experts, and `export` writes their
+demonstrations as Bridge-format RLDS.
 """
