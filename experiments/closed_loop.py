@@ -23,7 +23,7 @@ from flax import nnx
 
 from rmjax import actions
 from rmjax.errors import ConfigError
-from rmjax.fileio import atomic_write_json, atomic_write_text
+from rmjax.fileio import atomic_write_figure, atomic_write_json, atomic_write_text
 from rmjax.instructions import encode_instructions
 
 SELECTORS = ("greedy", "sample", "robomonkey", "sample-verify", "majority", "random")
@@ -158,9 +158,8 @@ def plot(metrics: dict, path: str) -> None:
     ax.set_ylabel("success rate (95% Wilson)")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path + ".tmp.png", dpi=120)
+    atomic_write_figure(fig, path, dpi=120)
     plt.close(fig)
-    os.replace(path + ".tmp.png", path)
 
 
 def evaluate(cfg: EvalConfig, out: str) -> dict:

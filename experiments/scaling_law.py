@@ -27,7 +27,7 @@ from tqdm import tqdm
 from rmjax import actions
 from rmjax.actions import ActionStats
 from rmjax.errors import ConfigError
-from rmjax.fileio import atomic_write_json, atomic_write_text
+from rmjax.fileio import atomic_write_figure, atomic_write_json, atomic_write_text
 from rmjax.instructions import DEFAULT_MAX_LEN, encode_instructions
 from rmjax.samplers import Sampler
 
@@ -199,9 +199,8 @@ def plot(results: dict, path: str) -> None:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path + ".tmp.png", dpi=130)
+    atomic_write_figure(fig, path, dpi=130)
     plt.close(fig)
-    os.replace(path + ".tmp.png", path)
 
 
 def report(results: dict, cfg: SweepConfig) -> str:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import io
 import json
 import os
 import time
@@ -39,7 +38,7 @@ from tqdm.auto import tqdm
 from rmjax.actions import ActionStats
 from rmjax.checkpoint import Checkpointer
 from rmjax.errors import ConfigError
-from rmjax.fileio import atomic_write_bytes, atomic_write_json
+from rmjax.fileio import atomic_write_bytes, atomic_write_figure, atomic_write_json
 from rmjax.models.policy import Policy, PolicyConfig, count_params
 
 CONFIG_FILE = "config.json"
@@ -200,10 +199,8 @@ def plot_loss(run_dir: str) -> str:
     ax.set_ylabel("cross-entropy (nats per action dim)")
     ax.set_title(f"base policy BC: {os.path.basename(os.path.abspath(run_dir))}")
     ax.grid(alpha=0.3)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
     path = os.path.join(run_dir, LOSS_PLOT)
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_write_figure(fig, path)
     return path
 
 
