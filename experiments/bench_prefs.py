@@ -28,16 +28,12 @@ import numpy as np
 from data_pipeline.preferences import comparison_counts, make_clusterer
 from rmjax.actions import BRIDGE_V2_STATS
 from rmjax.instructions import encode_instructions
-from rmjax.samplers import GaussianSampler, RandomSampler
 
 
 def make_sampler(policy: str, sampler: str, stats):
-    if policy == "random":
-        return RandomSampler(stats)
-    from rmjax.policy_io import load_policy
+    from rmjax.policy_io import make_sampler as by_kind
 
-    base = load_policy(policy)
-    return GaussianSampler(base) if sampler == "gaussian" else base
+    return by_kind("random" if policy == "random" else sampler, policy, stats)
 
 
 def device_throughput(sampler, n, k, batch, image_size, iters=10) -> dict:

@@ -6,22 +6,6 @@ import argparse
 import json
 import sys
 
-def _make_sampler_factory(cfg):
-    """stats -> Sampler for a PrefsConfig: the random sampler, or a policy run (plain or Gaussian)."""
-    from rmjax.samplers import GaussianSampler, RandomSampler
-
-    def make(stats):
-        if cfg.policy == "random" or cfg.sampler == "random":
-            base = RandomSampler(stats)
-        else:
-            from rmjax.policy_io import load_policy
-
-            base = load_policy(cfg.policy)
-        return GaussianSampler(base, num_base=cfg.gaussian_base) if cfg.sampler == "gaussian" else base
-
-    return make
-
-
 def _cmd_prefs_generate(args: argparse.Namespace) -> int:
     from data_pipeline.generate import PrefsConfig, generate
 
@@ -35,7 +19,11 @@ def _cmd_prefs_generate(args: argparse.Namespace) -> int:
                       on_bad=args.on_bad, sampler=args.sampler, n=args.n, k=args.k, temperature=args.temperature,
                       gaussian_base=args.gaussian_base, seed=args.seed, groups_per_shard=args.groups_per_shard,
                       batch_size=args.batch_size, kmeans_iters=args.kmeans_iters, num_processes=num_processes)
-    manifest = generate(cfg, args.out, process_index, _make_sampler_factory(cfg),
+    from rmjax.policy_io import make_sampler
+
+    # PrefsConfig records sampler "random" whenever --policy random, so the kind alone decides.
+    manifest = generate(cfg, args.out, process_index,
+                        lambda stats: make_sampler(cfg.sampler, cfg.policy, stats, cfg.gaussian_base),
                         progress=not args.no_progress and sys.stderr.isatty())
     shards = manifest["shards"]
     print(json.dumps({"out": args.out, "process": process_index, "shards": len(shards),

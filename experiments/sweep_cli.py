@@ -9,7 +9,7 @@ import sys
 
 def _cmd_sweep_scaling(args: argparse.Namespace) -> int:
     from experiments.scaling_law import SweepConfig, main_sweep
-    from rmjax.samplers import GaussianSampler, RandomSampler
+    from rmjax import policy_io
 
     cfg = SweepConfig(data_dir=os.path.abspath(args.data_dir), policies=tuple(os.path.abspath(p) for p in args.policy),
                       samplers=tuple(s.strip() for s in args.samplers.split(",") if s.strip()), tuples=args.tuples,
@@ -17,12 +17,7 @@ def _cmd_sweep_scaling(args: argparse.Namespace) -> int:
                       chunk=args.chunk, batch=args.batch, bootstrap=args.bootstrap, seed=args.seed, split=args.split)
 
     def make_sampler(name, policy, stats):
-        if name == "random":
-            return RandomSampler(stats)
-        from rmjax.policy_io import load_policy
-
-        base = load_policy(policy)
-        return GaussianSampler(base, num_base=cfg.gaussian_base) if name == "gaussian" else base
+        return policy_io.make_sampler(name, policy, stats, cfg.gaussian_base)
 
     image_size = lambda sampler: getattr(getattr(sampler, "base", sampler), "image_size", None)
     payload = main_sweep(cfg, args.out, make_sampler, image_size, progress=not args.no_progress and sys.stderr.isatty())

@@ -45,3 +45,16 @@ def load_policy(run_dir: str, step: int | None = None) -> BasePolicySampler:
     finally:
         ckpt.close()
     return BasePolicySampler(graphdef, state, stats, config)
+
+
+def make_sampler(kind: str, policy_run: str | None, stats: ActionStats, gaussian_base: int = 4):
+    """The candidate source by name: "random" (uniform tokens over `stats`), "policy" (the run's
+    samples) or "gaussian" (fitted on `gaussian_base` of the run's samples)."""
+    from rmjax.samplers import GaussianSampler, RandomSampler
+
+    if kind == "random":
+        return RandomSampler(stats)
+    if kind not in ("policy", "gaussian"):
+        raise ConfigError(f"unknown sampler {kind!r}; choose random, policy or gaussian")
+    base = load_policy(policy_run)
+    return GaussianSampler(base, num_base=gaussian_base) if kind == "gaussian" else base
