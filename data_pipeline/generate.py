@@ -12,7 +12,6 @@ is byte-identical to an uninterrupted run.
 from __future__ import annotations
 
 import dataclasses
-import glob
 import itertools
 import json
 import os
@@ -217,7 +216,7 @@ def generate(cfg: PrefsConfig, out: str, process_index: int, make_sampler: Calla
         return manifest
     manifest["shards"] = _verified_prefix(out, manifest)
     manifest["complete"] = False
-    for stray in glob.glob(os.path.join(out, f"groups-{shards.process_tag(process_index, cfg.num_processes)}-*.tmp")):
+    for stray in shards.stray_temporaries(out, process_index, cfg.num_processes):
         os.unlink(stray)
 
     runner = _BatchRunner(cfg, sampler, stats)

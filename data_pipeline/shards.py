@@ -77,6 +77,13 @@ def manifest_path(out: str, process_index: int, process_count: int) -> str:
     return os.path.join(out, f"manifest-{process_tag(process_index, process_count)}.json")
 
 
+def stray_temporaries(out: str, process_index: int, process_count: int) -> list[str]:
+    """Temporaries a killed run of this process left: half-written shards and manifest rewrites."""
+    tag = process_tag(process_index, process_count)
+    return sorted(glob.glob(os.path.join(out, f"groups-{tag}-*.tmp"))
+                  + glob.glob(os.path.join(out, f".manifest-{tag}.json.*.tmp")))
+
+
 def file_sha256(path: str) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

@@ -1,9 +1,9 @@
 """Clustering, groups, sharded resumable generation and the grouped loader."""
 
 import hashlib
-import shutil
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -160,6 +160,25 @@ def test_kill_9_then_resume_is_byte_identical(many_tuples, tmp_path):
     assert _digests(out) == _digests(reference)
     assert summarize_prefs(out) == summarize_prefs(reference)
     assert not [f for f in os.listdir(out) if f.endswith(".tmp")]
+
+
+def test_resume_removes_what_a_killed_write_left(bridge_debug_dir, debug_prefs, tmp_path):
+    """A kill can land inside any atomic write: a shard's or the manifest's temporary stays behind."""
+    out = str(tmp_path / "copy")
+    shutil.copytree(debug_prefs, out)
+    mpath = shards.manifest_path(out, 0, 1)
+    manifest = shards.load_manifest(mpath)
+    manifest["shards"], manifest["complete"] = manifest["shards"][:4], False
+    shards.save_manifest(mpath, manifest)
+    leftovers = [os.path.join(out, ".manifest-p00000-of-00001.json.x1y2.tmp"),
+                 os.path.join(out, shards.shard_name(0, 1, 4) + ".tmp")]
+    for path in leftovers:
+        with open(path, "wb") as f:
+            f.write(b"half")
+    assert sorted(shards.stray_temporaries(out, 0, 1)) == sorted(leftovers)
+    generate(_prefs_cfg(bridge_debug_dir), out, 0, _random)
+    assert not [f for f in os.listdir(out) if f.endswith(".tmp")]
+    assert _digests(out) == _digests(debug_prefs)
 
 
 def test_two_processes_cover_every_tuple_once(bridge_debug_dir, tmp_path):
