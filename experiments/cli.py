@@ -52,9 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     inspect.add_argument("--compact", action="store_true", help="print the JSON on one line")
     inspect.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     inspect.set_defaults(func=_cmd_data_inspect)
-    from experiments import eval_cli, policy_cli, prefs_cli, sim_cli, sweep_cli, verifier_cli
+    from experiments import convert_cli, eval_cli, policy_cli, prefs_cli, report_cli, sim_cli, sweep_cli, verifier_cli
 
-    for module in (sim_cli, policy_cli, prefs_cli, verifier_cli, eval_cli, sweep_cli):
+    for module in (sim_cli, policy_cli, prefs_cli, verifier_cli, eval_cli, sweep_cli, report_cli, convert_cli):
         module.register(groups)
     return parser
 
