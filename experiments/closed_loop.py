@@ -26,7 +26,7 @@ from rmjax.errors import ConfigError
 from rmjax.fileio import atomic_write_figure, atomic_write_json, atomic_write_text
 from rmjax.instructions import encode_instructions
 
-SELECTORS = ("greedy", "sample", "robomonkey", "sample-verify", "majority", "random")
+SELECTORS = ("greedy", "sample", "robomonkey", "sample-verify", "majority", "random", "sim-oracle")
 NEEDS_VERIFIER = ("robomonkey", "sample-verify")
 
 
@@ -53,6 +53,7 @@ class EvalConfig:
     num_candidates: int = 16  # K̂
     temperature: float = 1.0
     horizon: int | None = None  # None: the env's episode length
+    lookahead: int = 1  # sim oracle: control steps each candidate is tried for
 
     def __post_init__(self):
         from sim_mjx.tasks import TASKS
@@ -62,11 +63,54 @@ class EvalConfig:
             raise ConfigError(f"unknown tasks {unknown}; choose from {sorted(TASKS)} or all")
         bad = [s for s in self.selectors if s not in SELECTORS]
         if bad:
-            raise ConfigError(f"unknown selectors {bad}; available: {SELECTORS} (the sim oracle is not built yet)")
+            raise ConfigError(f"unknown selectors {bad}; available: {', '.join(SELECTORS)}")
         if any(s in NEEDS_VERIFIER for s in self.selectors) and not self.verifier:
             raise ConfigError(f"selectors {[s for s in self.selectors if s in NEEDS_VERIFIER]} need --verifier RUN")
-        if self.num_candidates < 1 or self.num_samples < 2 or self.envs < 1:
-            raise ConfigError("need --k-candidates >= 1, --n-samples >= 2 and --envs >= 1")
+        if self.num_candidates < 1 or self.num_samples < 2 or self.envs < 1 or self.lookahead < 1:
+            raise ConfigError(f"need --k-candidates >= 1 (got {self.num_candidates}), --n-samples >= 2 (got "
+                              f"{self.num_samples}), --envs >= 1 (got {self.envs}) and --lookahead >= 1 "
+                              f"(got {self.lookahead})")
+
+
+def _verifier_config(run_dir: str) -> dict:
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        raise ConfigError(f"verifier run {run_dir!r} has no config.json; is it a folder written by 'rmjax verifier train'?")
+    with open(path) as f:
+        return json.load(f)
+
+
+def check_verifier_fits(run_dir: str, policy) -> None:
+    """Stop before any compile when the verifier cannot judge this policy's actions or frames.
+
+    Its action tokens must mean the same actions (the statistics of the preferences it was trained
+    on equal the policy's: the 256 bins span q01..q99 of those), and the frames the env renders for
+    the policy must be at least the verifier's input size (we downsample, never upsample).
+    """
+    from data_pipeline.loader import load_stats
+    from rmjax.actions import ActionStats
+
+    resolved = _verifier_config(run_dir)
+    loader = resolved.get("loader") or {}
+    stats_dir = loader.get("stats_dir") or loader.get("prefs_dir")
+    if "action_stats" in resolved:  # what `rmjax verifier train` records; older runs name their prefs folder
+        trained, where = ActionStats.from_dict(resolved["action_stats"]), f"{run_dir}/config.json"
+    elif stats_dir and os.path.exists(os.path.join(stats_dir, "stats.json")):
+        trained, where = load_stats(stats_dir), stats_dir
+    else:
+        trained = None  # a converted checkpoint carries no training statistics: nothing to compare
+    for name in ("q01", "q99") if trained is not None else ():
+        a, b = np.asarray(getattr(trained, name)), np.asarray(getattr(policy.stats, name))
+        if not np.allclose(a, b, rtol=1e-5, atol=1e-7):
+            raise ConfigError(
+                f"verifier {run_dir!r} and the policy use different action vocabularies: {name} of the "
+                f"verifier's training data ({where}) is {np.round(a, 5).tolist()}, the policy's is "
+                f"{np.round(b, 5).tolist()}; train the verifier on preferences from the policy's dataset")
+    need = int(resolved["model"]["vit"]["image_size"])
+    have = int(policy.image_size[0])
+    if have < need:
+        raise ConfigError(f"verifier {run_dir!r} takes {need}x{need} images but the policy's frames are "
+                          f"{have}x{have}; use a verifier trained at <= {have} px or a policy at >= {need} px")
 
 
 def verifier_scorer(run_dir: str, stats, instruction: str):
@@ -76,8 +120,7 @@ def verifier_scorer(run_dir: str, stats, instruction: str):
     from rmjax.models.verifier import VerifierConfig, prompt_builder
     from rmjax.train import TrainConfig, load_trained
 
-    with open(os.path.join(run_dir, "config.json")) as f:
-        resolved = json.load(f)
+    resolved = _verifier_config(run_dir)
     model_cfg = VerifierConfig.from_dict(resolved["model"])
     train_cfg = config_lib.from_dict(TrainConfig, resolved["train"])
     model = load_trained(verifier_task(model_cfg, train_cfg.seed), train_cfg, run_dir)
@@ -97,7 +140,7 @@ def verifier_scorer(run_dir: str, stats, instruction: str):
     return score
 
 
-def make_selector(name: str, policy, score_fn, stats, cfg: EvalConfig):
+def make_selector(name: str, policy, score_fn, stats, cfg: EvalConfig, env=None):
     from rmjax import select
 
     if name == "greedy":
@@ -110,6 +153,11 @@ def make_selector(name: str, policy, score_fn, stats, cfg: EvalConfig):
         return select.SampleAndVerify(policy, score_fn, cfg.num_candidates, cfg.temperature)
     if name == "majority":
         return select.MajorityVote(policy, cfg.num_candidates, cfg.temperature)
+    if name == "sim-oracle":
+        from sim_mjx.oracle import SimOracle
+
+        propose = select.RoboMonkey(policy, None, stats, cfg.num_samples, cfg.num_candidates, cfg.temperature).candidates
+        return SimOracle(env, propose, cfg.lookahead)
     return select.RandomChoice(policy, cfg.num_candidates, cfg.temperature)
 
 
@@ -121,13 +169,16 @@ def run_task(task: str, cfg: EvalConfig, policy, make_score) -> dict:
     score_fn = make_score(env.instruction) if cfg.verifier else None
     out = {}
     for name in cfg.selectors:
-        selector = make_selector(name, policy, score_fn, policy.stats, cfg)
-        choose = jax.jit(lambda key, image, state: selector.select(key, {"image": image, "state": state}, instr))
+        selector = make_selector(name, policy, score_fn, policy.stats, cfg, env)
+        if getattr(selector, "needs_env_state", False):
+            choose = jax.jit(lambda key, image, obs, s: selector.select(key, {"image": image, "state": obs}, instr, s))
+        else:
+            choose = jax.jit(lambda key, image, obs, s: selector.select(key, {"image": image, "state": obs}, instr))
         state = env.jit.reset(jax.random.fold_in(jax.random.key(cfg.seed), 0), cfg.envs)  # same starts for all
         key = jax.random.fold_in(jax.random.key(cfg.seed), 1)
         horizon = cfg.horizon or env.config.max_episode_steps
         for t in range(horizon):
-            action = choose(jax.random.fold_in(key, t), env.jit.render(state), env.jit.observation(state))
+            action = choose(jax.random.fold_in(key, t), env.jit.render(state), env.jit.observation(state), state)
             state = env.jit.step(state, action)
         success = np.asarray(env.jit.success(state))
         k = int(success.sum())
@@ -166,6 +217,8 @@ def evaluate(cfg: EvalConfig, out: str) -> dict:
     from rmjax.policy_io import load_policy
 
     policy = load_policy(cfg.policy)
+    if cfg.verifier:
+        check_verifier_fits(cfg.verifier, policy)
     make_score = (lambda instruction: verifier_scorer(cfg.verifier, policy.stats, instruction)) if cfg.verifier else None
     os.makedirs(out, exist_ok=True)
     atomic_write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))

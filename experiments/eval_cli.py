@@ -16,7 +16,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
                      verifier=os.path.abspath(args.verifier) if args.verifier else None,
                      selectors=tuple(s.strip() for s in args.selectors.split(",") if s.strip()), envs=args.envs,
                      seed=args.seed, num_samples=args.n_samples, num_candidates=args.k_candidates,
-                     temperature=args.temperature, horizon=args.horizon)
+                     temperature=args.temperature, horizon=args.horizon, lookahead=args.lookahead)
     metrics = evaluate(cfg, args.out)
     print(json.dumps({t: {s: m["success_rate"] for s, m in per.items()} for t, per in metrics.items()}))
     return 0
@@ -30,7 +30,9 @@ def register(groups) -> None:
     sim = cmds.add_parser(
         "sim", formatter_class=argparse.ArgumentDefaultsHelpFormatter, help="success rate of each selector",
         description=("Run every selector on the same seeded initial states, all envs in parallel, for the "
-                     "episode's horizon; success by SIMPLER's rule at the end. Writes OUT/metrics.json (95%% Wilson "
+                     "episode's horizon; success by SIMPLER's rule at the end. sim-oracle tries each of RoboMonkey's K̂ "
+                     "candidates in a copy of the env for --lookahead steps and acts on the one that got furthest "
+                     "(gripper-to-object plus object-to-goal distance, success bonus). Writes OUT/metrics.json (95%% Wilson "
                      "intervals), OUT/report.md, OUT/success.png and OUT/config.json."))
     sim.add_argument("--task", required=True, help="task name or all")
     sim.add_argument("--policy", required=True, help="base policy run directory")
@@ -42,5 +44,7 @@ def register(groups) -> None:
     sim.add_argument("--k-candidates", type=int, default=16, help="K̂: candidates scored per step")
     sim.add_argument("--temperature", type=float, default=1.0, help="policy sampling temperature T")
     sim.add_argument("--horizon", type=int, help="control steps per episode (default: the task's)")
+    sim.add_argument("--lookahead", type=int, default=1,
+                     help="sim-oracle: control steps each candidate is tried for in a copy of the env")
     sim.add_argument("--out", required=True, help="output folder")
     sim.set_defaults(func=_cmd_sim)

@@ -49,7 +49,7 @@ def verifier_task(model_cfg, seed: int):
 def _cmd_train(args: argparse.Namespace) -> int:
     import jax
 
-    from data_pipeline.loader import LoaderConfig, make_loader
+    from data_pipeline.loader import LoaderConfig, load_stats, make_loader
     from rmjax.models.verifier import verifier_preset
     from rmjax.train import TrainConfig, fit, resolved
 
@@ -68,7 +68,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                    if args.eval_prefs else None)
     task = verifier_task(model_cfg, cfg.seed)
     last = fit(task, cfg, args.run, resolved(cfg, model=model_cfg, loader=loader, eval_loader=eval_loader,
-                                              preset=args.config),
+                                              preset=args.config,
+                                              action_stats=load_stats(loader.prefs_dir).to_dict()),
                lambda: iter(make_loader(loader)),
                (lambda: iter(make_loader(eval_loader))) if eval_loader else None,
                progress=not args.no_progress and sys.stderr.isatty())

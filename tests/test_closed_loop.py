@@ -2,7 +2,15 @@
 
 import pytest
 
-from experiments.closed_loop import EvalConfig, wilson
+import dataclasses
+import json
+import types
+
+import numpy as np
+
+from experiments import cli
+from experiments.closed_loop import EvalConfig, check_verifier_fits, wilson
+from rmjax.actions import BRIDGE_V2_STATS
 from rmjax.errors import ConfigError
 
 
@@ -13,7 +21,8 @@ def test_wilson_interval_by_hand():
 
 
 @pytest.mark.parametrize("kw, message", [({"tasks": ("fly_to_moon",)}, "unknown tasks"),
-                                         ({"selectors": ("sim-oracle",)}, "not built yet"),
+                                         ({"selectors": ("oracle",)}, "unknown selectors"),
+                                         ({"lookahead": 0}, "lookahead"),
                                          ({"selectors": ("robomonkey",)}, "need --verifier"),
                                          ({"num_candidates": 0}, "k-candidates")])
 def test_bad_eval_config_fails_before_any_compile(kw, message):
@@ -21,3 +30,30 @@ def test_bad_eval_config_fails_before_any_compile(kw, message):
     base.update(kw)
     with pytest.raises(ConfigError, match=message):
         EvalConfig(**base)
+
+
+def _verifier_run(tmp_path, stats, image_size, name="verifier"):
+    run = tmp_path / name
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"model": {"vit": {"image_size": image_size}},
+                                                 "action_stats": stats.to_dict()}))
+    return str(run)
+
+
+def test_a_verifier_with_another_action_vocabulary_is_refused(tmp_path):
+    policy = types.SimpleNamespace(stats=BRIDGE_V2_STATS, image_size=(64, 64))
+    check_verifier_fits(_verifier_run(tmp_path, BRIDGE_V2_STATS, 32), policy)  # same vocabulary, smaller input: fine
+    other = dataclasses.replace(BRIDGE_V2_STATS, q99=np.asarray(BRIDGE_V2_STATS.q99) * 2)
+    with pytest.raises(ConfigError, match="different action vocabularies: q99"):
+        check_verifier_fits(_verifier_run(tmp_path, other, 32, "other"), policy)
+
+
+def test_a_verifier_larger_than_the_policy_frames_is_refused(tmp_path):
+    policy = types.SimpleNamespace(stats=BRIDGE_V2_STATS, image_size=(64, 64))
+    with pytest.raises(ConfigError, match="takes 336x336 images but the policy's frames are 64x64"):
+        check_verifier_fits(_verifier_run(tmp_path, BRIDGE_V2_STATS, 336), policy)
+
+
+def test_cli_bad_sweep_k_is_exit_2(capsys):
+    assert cli.main(["sweep", "sim", "--task", "put_carrot_on_plate", "--policy", "P", "--k", "4,2", "--out", "O"]) == 2
+    assert "--k must be increasing" in capsys.readouterr().err
