@@ -97,7 +97,9 @@ class HFTokenizer:
     The prompt is encoded in pieces (text before the image, after it, after the actions), each
     without special tokens, as LLaVA's `tokenizer_image_token` does; whether a checkpoint's
     SentencePiece normalizer adds a leading "▁" to each piece is the checkpoint's own behaviour,
-    kept as it is (parity with transformers is the checkpoint-import issue's test, not yet written).
+    kept as it is. `rmjax convert llava` copies a checkpoint's `tokenizer.json` into the run and
+    points the config here; tests/test_convert_llava.py checks the ids equal transformers' fast
+    tokenizer on the same file.
     """
 
     def __init__(self, path: str, vocab_size: int):

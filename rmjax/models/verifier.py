@@ -35,7 +35,7 @@ from rmjax.actions import ACTION_DIM, NUM_BINS, ActionStats
 from rmjax.errors import ConfigError
 from rmjax.models.decoder import Decoder, DecoderConfig
 from rmjax.models.lora import TRAINABLE_LORA, HeadParam, LoRAConfig, merge_lora, trainable_filter  # noqa: F401
-from rmjax.models.vit import ViT, ViTConfig, linear, preprocess_images
+from rmjax.models.vit import ViT, ViTConfig, linear, preprocess_images  # noqa: F401
 from rmjax.prompt import PromptBatch, PromptBuilder
 
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
@@ -189,7 +189,7 @@ class Verifier(nnx.Module):
 
     def encode_image(self, images):
         """uint8 `[G, H, W, 3]` (any size) -> image tokens `[G, N, D]` in the decoder's width."""
-        return self.projector(self.vit(preprocess_images(images, self.cfg.vit.image_size)))
+        return self.projector(self.vit(self.cfg.vit.preprocess(images)))
 
     def prefix(self, images, prompt: PromptBatch):
         """Prefix embeddings `[G, T, D]`, key mask `[G, T]` and positions `[G, T]`, T = P + N.

@@ -28,6 +28,7 @@ from rmjax.errors import ConfigError
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 FEATURES = ("patch", "cls_patch")
+ACTIVATIONS = ("quick_gelu", "gelu")  # OpenAI CLIP uses quick-GELU; other CLIP-style towers exact GELU
 
 _INIT = nnx.initializers.normal(0.02)
 
@@ -51,6 +52,12 @@ class ViTConfig:
     select_layer: int = -2  # LLaVA's mm_vision_select_layer: index into [embeddings, block 1, ..., block L]
     select_feature: str = "patch"  # "patch" drops the class token (LLaVA); "cls_patch" keeps it
     ln_eps: float = 1e-5
+    act: str = "quick_gelu"  # the blocks' MLP activation, one of ACTIVATIONS
+    # Image preprocessing (see `preprocess_images`); the defaults are LLaVA-1.5's own recipe.
+    pad_to_square: bool = True  # pad with the mean colour first (LLaVA's "pad" aspect-ratio mode)
+    resize_shortest: int | None = None  # resize the shortest side to this (None: image_size), then centre-crop
+    image_mean: tuple[float, ...] = CLIP_MEAN
+    image_std: tuple[float, ...] = CLIP_STD
 
     def __post_init__(self):
         for name in ("image_size", "patch_size", "width", "num_layers", "num_heads", "mlp_dim"):
@@ -66,6 +73,25 @@ class ViTConfig:
             raise ConfigError(f"vit config: select_feature must be one of {FEATURES}, got {self.select_feature!r}")
         if not self.ln_eps > 0:
             raise ConfigError(f"vit config: ln_eps must be > 0, got {self.ln_eps!r}")
+        if self.act not in ACTIVATIONS:
+            raise ConfigError(f"vit config: act must be one of {ACTIVATIONS}, got {self.act!r}")
+        if not isinstance(self.pad_to_square, bool):
+            raise ConfigError(f"vit config: pad_to_square must be true or false, got {self.pad_to_square!r}")
+        if self.resize_shortest is not None:
+            _positive_int(self.resize_shortest, "vit config: resize_shortest")
+            if self.resize_shortest < self.image_size:
+                raise ConfigError(f"vit config: resize_shortest {self.resize_shortest} is smaller than the crop "
+                                  f"image_size {self.image_size}")
+        for name in ("image_mean", "image_std"):
+            value = getattr(self, name)
+            try:
+                value = tuple(float(v) for v in value)
+            except (TypeError, ValueError):
+                raise ConfigError(f"vit config: {name} must be 3 numbers, got {value!r}") from None
+            if len(value) != 3 or (name == "image_std" and min(value) <= 0):
+                raise ConfigError(f"vit config: {name} must be 3 numbers (std > 0), got {value!r}")
+            # Tuples, not the lists JSON gives back: the config is static in the jitted graph, so hashable.
+            object.__setattr__(self, name, value)
 
     @property
     def num_patches(self) -> int:
@@ -85,36 +111,61 @@ class ViTConfig:
         """Image tokens handed to the projector."""
         return self.num_patches + (self.select_feature == "cls_patch")
 
+    def preprocess(self, images) -> jax.Array:
+        """uint8 `[G, H, W, 3]` -> float32 `[G, image_size, image_size, 3]` by this config's recipe."""
+        return preprocess_images(images, self.image_size, pad_to_square=self.pad_to_square,
+                                 resize_shortest=self.resize_shortest, mean=self.image_mean, std=self.image_std)
+
 
 # ---------------------------------------------------------------------------------------------
 # Preprocessing
 
 
-def preprocess_images(images, size: int) -> jax.Array:
-    """uint8 `[G, H, W, 3]` -> float32 `[G, size, size, 3]`, as LLaVA-1.5 prepares images for CLIP.
+def _resized_shape(h: int, w: int, shortest: int) -> tuple[int, int]:
+    """`(h, w)` scaled so the shorter side is `shortest`, the longer one truncated as HF's CLIP processor does."""
+    if h <= w:
+        return shortest, int(shortest * w / h)
+    return int(shortest * h / w), shortest
 
-    1. pad to square with CLIP's mean colour (LLaVA's "pad" aspect-ratio mode), centred;
-    2. resize to `size` x `size`, bicubic with antialiasing (CLIP resizes with PIL's bicubic; this
-       is close, not bit-identical); skipped when the image already has that size;
-    3. scale to [0, 1] and normalize with CLIP's per-channel mean and std.
-    Runs under jit (shapes are static), so the trainer feeds the loader's uint8 images as they are.
+
+def preprocess_images(images, size: int, *, pad_to_square: bool = True, resize_shortest: int | None = None,
+                      mean=CLIP_MEAN, std=CLIP_STD) -> jax.Array:
+    """uint8 `[G, H, W, 3]` -> float32 `[G, size, size, 3]`, as a LLaVA-1.5 checkpoint prepares images for CLIP.
+
+    1. `pad_to_square`: pad to square with the mean colour (`int(mean * 255)`), centred (LLaVA's
+       "pad" aspect-ratio mode; the HF image processor's `do_pad`);
+    2. resize so the shortest side is `resize_shortest` (default `size`), bicubic with antialiasing
+       (CLIP resizes with PIL's bicubic; this is close, not bit-identical); skipped when the image
+       already has that size;
+    3. centre-crop to `size` x `size` (a no-op after padding when `resize_shortest` is `size`);
+    4. scale to [0, 1] and normalize with the per-channel `mean` and `std`.
+    With the defaults this is LLaVA-1.5's recipe. Runs under jit (shapes are static), so the
+    trainer feeds the loader's uint8 images as they are. `ViTConfig.preprocess` passes a config's fields.
     """
     x = jnp.asarray(images)
     if x.ndim != 4 or x.shape[-1] != 3:
         raise ConfigError(f"images must be [G, H, W, 3], got shape {tuple(x.shape)}")
     x = x.astype(jnp.float32)
     g, h, w, _ = x.shape
-    if h != w:
+    if pad_to_square and h != w:
         side = max(h, w)
-        fill = jnp.asarray([int(m * 255) for m in CLIP_MEAN], jnp.float32)
+        fill = jnp.asarray([int(m * 255) for m in mean], jnp.float32)
         canvas = jnp.broadcast_to(fill, (g, side, side, 3))
         top, left = (side - h) // 2, (side - w) // 2
         x = jax.lax.dynamic_update_slice(canvas, x, (0, top, left, 0))
-    if x.shape[1] != size:
-        x = jax.image.resize(x, (g, size, size, 3), method="bicubic", antialias=True)
+        h = w = side
+    rh, rw = _resized_shape(h, w, size if resize_shortest is None else int(resize_shortest))
+    if (rh, rw) != (h, w):
+        x = jax.image.resize(x, (g, rh, rw, 3), method="bicubic", antialias=True)
         x = jnp.clip(x, 0.0, 255.0)  # bicubic overshoots; PIL clips to the uint8 range
+        h, w = rh, rw
+    if (h, w) != (size, size):
+        if h < size or w < size:
+            raise ConfigError(f"images of {h}x{w} after resizing cannot be centre-cropped to {size}x{size}")
+        top, left = (h - size) // 2, (w - size) // 2
+        x = x[:, top:top + size, left:left + size]
     x = x / 255.0
-    return (x - jnp.asarray(CLIP_MEAN)) / jnp.asarray(CLIP_STD)
+    return (x - jnp.asarray(mean, jnp.float32)) / jnp.asarray(std, jnp.float32)
 
 
 def patchify(pixels, patch: int):
@@ -132,6 +183,10 @@ def patchify(pixels, patch: int):
 def quick_gelu(x):
     """CLIP's activation, `x * sigmoid(1.702 x)`."""
     return x * jax.nn.sigmoid(1.702 * x)
+
+
+def _activation(name: str):
+    return quick_gelu if name == "quick_gelu" else (lambda x: jax.nn.gelu(x, approximate=False))
 
 
 def linear(d_in: int, d_out: int, axes: tuple[str, str], *, bias: bool, dtype, param_dtype, rngs: nnx.Rngs):
@@ -159,11 +214,13 @@ class LayerNorm(nnx.Module):
 
 
 class ViTBlock(nnx.Module):
-    """Pre-LN block: `x + attn(ln1(x))`, then `x + fc2(quick_gelu(fc1(ln2(x))))`; all projections biased."""
+    """Pre-LN block: `x + attn(ln1(x))`, then `x + fc2(act(fc1(ln2(x))))` (act: `cfg.act`, quick-GELU
+    for CLIP); all projections biased."""
 
     def __init__(self, cfg: ViTConfig, *, dtype, param_dtype, rngs: nnx.Rngs):
         d, kw = cfg.width, dict(bias=True, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
         self.num_heads = cfg.num_heads
+        self.act = cfg.act
         self.ln1 = LayerNorm(d, cfg.ln_eps, param_dtype=param_dtype)
         self.q = linear(d, d, ("vision_embed", "vision_heads"), **kw)
         self.k = linear(d, d, ("vision_embed", "vision_heads"), **kw)
@@ -182,7 +239,7 @@ class ViTBlock(nnx.Module):
         logits = jnp.einsum("gqhd,gkhd->ghqk", q, k).astype(jnp.float32) * (d // self.num_heads) ** -0.5
         weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
         x = x + self.o(jnp.einsum("ghqk,gkhd->gqhd", weights, v).reshape(g, t, d))
-        return x + self.fc2(quick_gelu(self.fc1(self.ln2(x))))
+        return x + self.fc2(_activation(self.act)(self.fc1(self.ln2(x))))
 
 
 class ViT(nnx.Module):
