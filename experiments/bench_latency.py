@@ -1,0 +1,516 @@
+"""Test-time latency and throughput of our stack, in the layout of the paper's Appendix G table.
+
+    python experiments/bench_latency.py [--verifier-preset tiny] [--policy-preset tiny]
+        [--batches 1,2,4,8,16,32,64,128] [--repeats 10] [--dtype auto] [--parts policy,verifier,robomonkey]
+        [--num-samples 5] [--num-candidates 16] [--tokenizer byte] [--llama-lengths] [--no-fp32-check]
+        [--out experiments/results/bench_latency_<device>.json]
+
+CPU reference (tiny verifier, tiny policy; writes experiments/results/bench_latency_cpu.json):
+
+    .venv/bin/python experiments/bench_latency.py --verifier-preset tiny --policy-preset tiny
+
+One H100 (the paper's setting is llava-7b; writes experiments/results/bench_latency_h100.json):
+
+    python experiments/bench_latency.py --verifier-preset llava-7b --policy-preset small [--llama-lengths]
+
+Prompt length decides most of the verifier's cost: each candidate runs 7 action tokens plus the
+suffix text, and the built-in byte tokenizer writes that suffix in 107 tokens where LLaMA's own
+tokenizer needs about 26. `--llama-lengths` times prompts cut to LLaMA-like lengths (the weights
+are random, so only lengths matter); the JSON records which was timed. Every distinct batch size
+is one XLA compile of the whole model, so at 7B split a sweep over calls (`--batches`, `--parts`)
+if one call must stay under a time limit.
+
+Three measurements, all for one observation (one robot, one control step):
+- policy sampling: the base policy (random weights) draws `batch` actions for the observation at
+  T = 1 (context prefilled once, the `batch` samples decoded together over its KV cache);
+- verifier scoring: `batch` candidates of the observation scored in one call (ViT + prefix once,
+  each candidate as a 7 + S token suffix over the prefix's KV cache);
+- the full RoboMonkey step: N̂ policy samples -> gripper vote + Gaussian -> K̂ candidates ->
+  tokenize -> verifier scores -> argmax, as one jitted function, timed from host arrays (image,
+  state) to the chosen action back on the host, so its Hz is what a robot loop would see.
+Latency is the median of `--repeats` calls after two warm-up calls (the first compiles), each
+ended with `jax.block_until_ready`; throughput = batch / latency. A row that runs out of device
+memory is recorded as such (larger batches of that part are then skipped) instead of ending the run.
+
+Weights are random: nothing here needs a checkpoint. The verifier is built from its abstract shape
+inside one jit with an explicit output sharding, so a 7B model is initialized on the device without
+a host-side copy (a bf16 run builds it in fp32 for the check below, then casts it: 28 + 14 GB at the
+peak for 7B, then 14 GB). It is built without LoRA: at test time
+adapters are merged into the base kernels (`rmjax.models.lora.merge_lora`), which gives exactly the
+structure of the plain model, so that is the model whose speed matters.
+
+Correctness, checked before timing (exit code 1 if it fails): the batched, prefix-shared scores of
+K̂ candidates from the very function that is timed equal each candidate scored on its own as a full
+sequence (`Verifier.score_full`, no cache, batch of one): in fp32 to within 10x the noise floor of
+summation order, and in bf16 to within 4x what bf16 itself costs against fp32 (see `judge`). A bf16
+run therefore builds the model in fp32 first, checks it, and casts it for timing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import os
+import platform
+import re
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from rmjax import actions
+from rmjax.actions import BRIDGE_V2_STATS, ActionStats
+from rmjax.instructions import encode_instructions
+from rmjax.models import policy as policy_lib
+from rmjax.models.verifier import (DTYPES, abstract_verifier, build_verifier, count_params, prompt_builder,
+                                   verifier_preset)
+from rmjax.prompt import PromptBatch
+from rmjax.select import RoboMonkey
+
+INSTRUCTION = "put the carrot on the plate"
+# Issue 6's targets for llava-7b on one H100, with the paper's figures (Appendix G) beside them.
+TARGET_16_MS, PAPER_16_MS = 40.0, 350.0
+TARGET_128_APS, PAPER_128_APS = 1000.0, 51.0
+# Token counts LLaMA's SentencePiece vocabulary gives the prompt's text after the image (with this
+# instruction) and the suffix: estimates at ~4.3 characters a token for plain English, since no
+# LLaMA tokenizer.json ships with rmjax. `--llama-lengths` times prompts of these lengths.
+LLAMA_TEXT_TOKENS, LLAMA_SUFFIX_TOKENS = 60, 26
+
+
+# ---------------------------------------------------------------------------------------------
+# Timing
+
+
+def measure(fn, repeats: int) -> dict:
+    """Median / min / max wall time of `fn()` (which must block) after two warm-up calls."""
+    t0 = time.perf_counter()
+    fn()  # compiles
+    first_s = time.perf_counter() - t0
+    fn()  # a second warm-up: first-run allocations and autotuning stay out of the numbers
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    ms = 1e3 * np.asarray(times)
+    return {"median_ms": float(np.median(ms)), "min_ms": float(ms.min()), "max_ms": float(ms.max()),
+            "first_call_s": first_s, "repeats": repeats}
+
+
+def is_oom(err: Exception) -> bool:
+    text = str(err)
+    return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower() or "OOM" in text
+
+
+def sweep(part: str, batches, run_one, rows: list, save) -> None:
+    """`run_one(batch) -> dict` for each batch; an OOM row is recorded and the larger ones skipped."""
+    oom_at = None
+    for b in batches:
+        row = {"part": part, "batch": b}
+        if oom_at is not None:
+            row["error"] = f"skipped: out of memory at batch {oom_at}"
+        else:
+            try:
+                row.update(run_one(b))
+                row["actions_per_s"] = b / (row["median_ms"] / 1e3)
+            except Exception as e:  # noqa: BLE001 -- only OOM is recorded; anything else is a bug
+                if not is_oom(e):
+                    raise
+                oom_at, row["error"] = b, "out of memory: " + str(e).splitlines()[0][:300]
+        rows.append(row)
+        print(f"{part} batch {b}: " + json.dumps({k: v for k, v in row.items() if k not in ("part", "batch")}),
+              file=sys.stderr)
+        save()
+
+
+# ---------------------------------------------------------------------------------------------
+# Models (random weights)
+
+
+def init_verifier(cfg, seed: int, device):
+    """(graphdef, state) of a random verifier, initialized by one jit straight onto `device`.
+
+    The abstract model (shapes only) gives the graphdef; the jitted build gives the state, so
+    no parameter ever exists on the host or in fp32 unless the config asks for it."""
+    graphdef, _ = nnx.split(abstract_verifier(cfg))
+    init = jax.jit(lambda: nnx.state(build_verifier(cfg, seed)),
+                   out_shardings=jax.sharding.SingleDeviceSharding(device))
+    return graphdef, init()
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def cast_state(state, dtype):
+    """Floating-point leaves of `state` in `dtype` (integer leaves, if any, left alone)."""
+    return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, state)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _score_shared(graphdef, state, images, prompt, tokens):
+    return nnx.merge(graphdef, state)(images, prompt, tokens)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _score_full(graphdef, state, images, prompt, tokens):
+    return nnx.merge(graphdef, state).score_full(images, prompt, tokens)
+
+
+@dataclasses.dataclass(frozen=True)
+class TracedPolicy:
+    """A `Sampler` over a policy merged inside the caller's trace.
+
+    `BasePolicySampler` holds concrete parameters; traced through an outer jit they would be baked
+    into the program as constants. Here the parameters arrive as jit arguments instead."""
+
+    model: policy_lib.Policy
+    stats: ActionStats
+
+    def sample(self, rng, observations, instructions, n, temperature=1.0):
+        bins = self.model.sample_bins(rng, observations["image"], instructions, n, temperature,
+                                      observations.get("state") if self.model.cfg.use_state else None)
+        return actions.unnormalize(actions.bins_to_normalized(bins), self.stats).astype(jnp.float32)
+
+
+def make_robomonkey_step(p_graphdef, v_graphdef, vocab: int, num_samples: int, num_candidates: int):
+    """jit(p_state, v_state, key, policy_image, verifier_image, state, instr, prompt) -> action [1, 7]."""
+
+    def step(p_state, v_state, key, policy_image, verifier_image, state, instr, prompt):
+        verifier = nnx.merge(v_graphdef, v_state)
+
+        def score_fn(obs, instructions, candidates):
+            del instructions  # the verifier reads the prompt built from the same instruction
+            return verifier(obs["verifier_image"], prompt, actions.encode(candidates, vocab, BRIDGE_V2_STATS))
+
+        selector = RoboMonkey(TracedPolicy(nnx.merge(p_graphdef, p_state), BRIDGE_V2_STATS), score_fn,
+                              BRIDGE_V2_STATS, num_samples, num_candidates, temperature=1.0)
+        obs = {"image": policy_image, "verifier_image": verifier_image, "state": state}
+        return selector.select(key, obs, instr)
+
+    return jax.jit(step)
+
+
+def shorten_prompt(prompt: PromptBatch, text_tokens: int | None, suffix_tokens: int | None) -> PromptBatch:
+    """The prompt cut to `text_tokens` after the image and `suffix_tokens` after the actions.
+
+    The built-in byte tokenizer spends one token per character, about 4x what LLaMA's own
+    tokenizer spends on this English prompt, and the suffix runs once per candidate. Random weights
+    do not care which ids they read, only how many, so cutting the byte prompt to LLaMA's lengths
+    times what a LLaVA tokenizer would cost, without needing its tokenizer.json."""
+    ids, mask, suffix, b = (np.asarray(prompt.prefix_ids), np.asarray(prompt.prefix_mask),
+                            np.asarray(prompt.suffix_ids), prompt.image_index)
+    if text_tokens is not None:
+        if not 0 < text_tokens <= int(mask[:, b:].sum(axis=1).min()):
+            raise SystemExit(f"--prefix-text-tokens must be in 1..{int(mask[:, b:].sum(axis=1).min())}")
+        # Text after the image is left-padded, so its last `text_tokens` columns are all real.
+        ids = np.concatenate([ids[:, :b], ids[:, -text_tokens:]], axis=1)
+        mask = np.concatenate([mask[:, :b], mask[:, -text_tokens:]], axis=1)
+    if suffix_tokens is not None:
+        if not 0 < suffix_tokens <= len(suffix):
+            raise SystemExit(f"--suffix-tokens must be in 1..{len(suffix)}")
+        suffix = suffix[:suffix_tokens]
+    return PromptBatch(ids, mask, suffix, b)
+
+
+# ---------------------------------------------------------------------------------------------
+# Correctness
+
+
+def check_scoring(v_graphdef, v_state, image, prompt, tokens, dtype: str) -> dict:
+    """Batched prefix-shared scores of `tokens [1, K, 7]` vs each candidate as its own full sequence.
+
+    fp32 runs at full matmul precision (GPUs otherwise use TF32 for fp32 dots, whose rounding
+    would swamp the comparison). Returns the measurements; `judge` decides."""
+    precision = "highest" if dtype == "float32" else None
+    with jax.default_matmul_precision(precision):
+        shared = np.asarray(_score_shared(v_graphdef, v_state, image, prompt, tokens), np.float64)[0]
+        separate = np.asarray([np.asarray(_score_full(v_graphdef, v_state, image, prompt, tokens[:, k:k + 1]))[0, 0]
+                               for k in range(tokens.shape[1])], np.float64)
+        # fp32 only (bf16 is judged against fp32, and a 7B compile is not free): the same full
+        # sequences as one batch, the same math in other shapes and summation orders; its distance
+        # to `separate` is the noise floor of the comparison.
+        full_batch = (np.asarray(_score_full(v_graphdef, v_state, image, prompt, tokens), np.float64)[0]
+                      if dtype == "float32" else separate)
+    err = float(np.abs(shared - separate).max())
+    spread = float(separate.std())
+    return {"dtype": dtype, "candidates": int(tokens.shape[1]), "max_abs_err": err,
+            "noise_full_batch_vs_separate": float(np.abs(full_batch - separate).max()) if dtype == "float32" else None,
+            "max_abs_reward": float(np.abs(separate).max()), "reward_std_over_candidates": spread,
+            "err_over_std": err / spread if spread > 0 else float("inf"),
+            "argmax_agrees": bool(np.argmax(shared) == np.argmax(separate)), "shared_rewards": shared.tolist()}
+
+
+def judge(c: dict, rounding: float | None) -> None:
+    """Sets `c["criterion"]` and `c["passed"]`.
+
+    Random weights make a weak witness: attention is nearly uniform, so the model barely notices
+    positions, and bugs of the kind a faster path could bring (suffix positions off by one, the
+    last prefix key masked out) move the tiny preset's scores by only ~5% of their spread over the
+    candidates, far inside any tolerance on the rewards' magnitude. They do move them ~1000x more
+    than summation order does, so fp32 is held to the noise floor: at most 10x the distance
+    between the full sequences run as one batch and one by one (plus 1e-4 max|reward|, should
+    that distance be exactly zero, as it can be when a backend picks the same kernels for both).
+    bf16 rounding dwarfs that floor, so the bf16 test is that the fast path adds no more error
+    than bf16 already costs against fp32 on the same weights (`rounding`, at most 4x); without an
+    fp32 run only a weak magnitude test is left."""
+    err, scale = c["max_abs_err"], c["max_abs_reward"]
+    floor = 1e-4 * scale
+    if not np.isfinite(err):
+        c["criterion"], c["passed"] = "finite", False
+    elif c["dtype"] == "float32":
+        noise = c["noise_full_batch_vs_separate"]
+        c["criterion"] = f"err <= 10 * noise floor ({noise:.1e}) + 1e-4 * max|reward|"
+        c["passed"] = bool(err <= 10 * noise + floor)
+    elif rounding is not None:
+        c["criterion"] = (f"err <= 4 * max|{c['dtype']} - float32| on the same weights ({rounding:.2e}) "
+                          f"+ 1e-4 * max|reward|")
+        c["passed"] = bool(err <= 4 * rounding + floor)
+    else:
+        c["criterion"] = "weak, no float32 reference: err <= 0.25 * max|reward|"
+        c["passed"] = bool(err <= 0.25 * scale)
+
+
+# ---------------------------------------------------------------------------------------------
+# Report
+
+
+def device_slug() -> str:
+    d = jax.devices()[0]
+    if d.platform == "cpu":
+        return "cpu"
+    kind = d.device_kind.lower()
+    m = re.search(r"\b([a-z]\d{2,3})\b", kind)  # "nvidia h100 80gb hbm3" -> h100
+    return m.group(1) if m else re.sub(r"[^a-z0-9]+", "_", kind).strip("_")
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
+    except OSError:
+        return platform.processor()
+
+
+def markdown(result: dict) -> str:
+    rows = result["rows"]
+    by = {(r["part"], r["batch"]): r for r in rows}
+    batches = sorted({r["batch"] for r in rows if r["part"] != "robomonkey"})
+
+    def cells(part, b) -> str:
+        r = by.get((part, b))
+        if r is None:
+            return " | "
+        if "error" in r:
+            return ("OOM" if r["error"].startswith("out of") else "skipped") + " | "
+        return f"{r['median_ms']:.2f} | {r['actions_per_s']:,.0f}"
+
+    v, p, m = result["verifier"], result["policy"], result["machine"]
+    lines = [f"verifier `{v['preset']}` ({v['params'] / 1e6:,.1f}M params, {v['dtype']}, prefix {v['prefix_tokens']} "
+             f"tokens, suffix 7 + {v['suffix_text_tokens']} per candidate, tokenizer {v['tokenizer']}"
+             + (", prompt cut to LLaMA-like lengths" if any(v["prompt_cut_to"].values()) else "") + "); policy "
+             f"`{p['preset']}` ({p['params'] / 1e6:,.2f}M params, fp32); {m['device']} ({m['host']}, load average "
+             f"{m['load_avg_start'][0]:.1f} at start)", "",
+             "| batch | policy sampling (ms) | policy actions/s | verifier scoring (ms) | verifier actions/s |",
+             "| --- | --- | --- | --- | --- |"]
+    for b in batches:
+        lines.append(f"| {b} | {cells('policy', b)} | {cells('verifier', b)} |")
+    for r in rows:
+        if r["part"] == "robomonkey":
+            body = (r["error"] if "error" in r else
+                    f"{r['median_ms']:.2f} ms = **{1e3 / r['median_ms']:.1f} Hz** "
+                    f"(min {r['min_ms']:.2f}, max {r['max_ms']:.2f} ms)")
+            lines += ["", f"RoboMonkey step, one observation, N̂={r['num_samples']} -> K̂={r['num_candidates']} "
+                          f"(host image in, action out): {body}"]
+    v16, v128 = by.get(("verifier", 16)), by.get(("verifier", 128))
+    ok = lambda r: r is not None and "error" not in r  # noqa: E731
+    lines += ["", "targets (llava-7b on one H100): 16 candidates scored <= "
+              f"{TARGET_16_MS:.0f} ms (paper {PAPER_16_MS:.0f} ms): "
+              + (f"{v16['median_ms']:.1f} ms" if ok(v16) else "n/a")
+              + f"; >= {TARGET_128_APS:,.0f} actions/s at batch 128 (paper {PAPER_128_APS:.0f}/s): "
+              + (f"{v128['actions_per_s']:,.0f}/s" if ok(v128) else "n/a")
+              + ("" if v["preset"] == "llava-7b" else f"  [this run: {v['preset']}, not comparable]")]
+    if f"{v['dtype']}_vs_float32" in result["check"]:
+        d = result["check"][f"{v['dtype']}_vs_float32"]
+        lines.append(f"{v['dtype']} vs float32 scores of the same weights (information): max |diff| "
+                     f"{d['max_abs_diff']:.2e}, argmax agrees {d['argmax_agrees']}")
+    for c in result["check"]["runs"]:
+        if "error" in c:
+            lines.append(f"scoring check {c['dtype']}: not run ({c['error']}) **FAIL**")
+            continue
+        lines.append(f"scoring check {c['dtype']} ({c['candidates']} candidates, one prefix-shared call vs each "
+                     f"alone as a full sequence): max |err| {c['max_abs_err']:.2e}; rewards: max |r| "
+                     f"{c['max_abs_reward']:.2e}, std over candidates {c['reward_std_over_candidates']:.2e}; "
+                     f"argmax agrees {c['argmax_agrees']}; {c['criterion']}: "
+                     + ("PASS" if c["passed"] else "**FAIL**"))
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--verifier-preset", default="tiny", help="tiny | small | 1b | llava-7b")
+    p.add_argument("--policy-preset", default="tiny", help="tiny | small")
+    p.add_argument("--batches", default="1,2,4,8,16,32,64,128", help="comma-separated batch sizes")
+    p.add_argument("--repeats", type=int, default=10, help="timed calls per row (median reported)")
+    p.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"),
+                   help="verifier compute and parameter dtype; auto: bfloat16 on accelerators, float32 on CPU")
+    p.add_argument("--parts", default="policy,verifier,robomonkey")
+    p.add_argument("--num-samples", type=int, default=5, help="N̂ of the RoboMonkey step")
+    p.add_argument("--num-candidates", type=int, default=16, help="K̂ of the RoboMonkey step (and of the check)")
+    p.add_argument("--tokenizer", default=None,
+                   help="verifier tokenizer: 'byte' or a tokenizer.json path (default: the preset's)")
+    p.add_argument("--prefix-text-tokens", type=int, default=None,
+                   help="cut the prompt text after the image to this many tokens (timing a shorter tokenization)")
+    p.add_argument("--suffix-tokens", type=int, default=None,
+                   help="cut the per-candidate suffix text to this many tokens (timing a shorter tokenization)")
+    p.add_argument("--llama-lengths", action="store_true",
+                   help=f"shorthand: --prefix-text-tokens {LLAMA_TEXT_TOKENS} --suffix-tokens {LLAMA_SUFFIX_TOKENS}, "
+                        "about what LLaMA's tokenizer makes of this prompt (the byte tokenizer: 257 and 107)")
+    p.add_argument("--no-fp32-check", dest="fp32_check", action="store_false",
+                   help="in a bf16 run, skip the strict check on an fp32 copy of the verifier")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_latency_<device>.json)")
+    args = p.parse_args(argv)
+    batches = sorted(int(b) for b in args.batches.split(","))
+    parts = set(args.parts.split(","))
+    device = jax.devices()[0]
+    dtype = args.dtype if args.dtype != "auto" else ("float32" if device.platform == "cpu" else "bfloat16")
+    out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
+                                   f"bench_latency_{device_slug()}.json")
+    rng = np.random.default_rng(args.seed)
+
+    overrides = {"lora": None, "dtype": dtype, "param_dtype": dtype}
+    if args.tokenizer:
+        overrides["tokenizer"] = args.tokenizer
+    v_cfg = verifier_preset(args.verifier_preset, **overrides)
+    p_cfg = policy_lib.preset(args.policy_preset)
+    vocab = v_cfg.vocab_size
+
+    # Correctness first, so that a broken fast path cannot produce a table that looks fine. In a
+    # bf16 run the strict check runs on the model in fp32, which is then cast to bf16 for timing:
+    # the same weights, and a peak of 28 + 14 GB for 7B while both exist, well inside one H100.
+    cand = rng.uniform(BRIDGE_V2_STATS.q01, BRIDGE_V2_STATS.q99, (1, args.num_candidates, 7)).astype(np.float32)
+    cand[..., 6] = 1.0
+    check_tokens = jax.device_put(actions.encode(cand, vocab, BRIDGE_V2_STATS).astype(np.int32))
+    prompt = prompt_builder(v_cfg.tokenizer, vocab)([INSTRUCTION])
+    if args.llama_lengths:
+        args.prefix_text_tokens = args.prefix_text_tokens or LLAMA_TEXT_TOKENS
+        args.suffix_tokens = args.suffix_tokens or LLAMA_SUFFIX_TOKENS
+    prompt = shorten_prompt(prompt, args.prefix_text_tokens, args.suffix_tokens)
+    prompt_dev = jax.device_put(prompt)
+    v_image = rng.integers(0, 256, (1, v_cfg.vit.image_size, v_cfg.vit.image_size, 3), dtype=np.uint8)
+    v_image_dev = jax.device_put(v_image)
+    checks, v_state = [], None
+    t0 = time.perf_counter()
+    v_graphdef, _ = nnx.split(abstract_verifier(v_cfg))
+    if dtype != "float32" and args.fp32_check:
+        try:
+            g32, s32 = init_verifier(dataclasses.replace(v_cfg, dtype="float32", param_dtype="float32"),
+                                     args.seed, device)
+            checks.append(check_scoring(g32, s32, v_image_dev, prompt_dev, check_tokens, "float32"))
+            v_state = cast_state(s32, DTYPES[dtype])
+        except Exception as e:  # noqa: BLE001
+            if not is_oom(e):
+                raise
+            checks.append({"dtype": "float32", "error": "out of memory: " + str(e).splitlines()[0][:300]})
+        finally:
+            g32 = s32 = None  # frees the fp32 weights
+    if v_state is None:
+        v_graphdef, v_state = init_verifier(v_cfg, args.seed, device)
+    jax.block_until_ready(v_state)
+    v_build_s = time.perf_counter() - t0
+    sampler = policy_lib.BasePolicySampler.from_model(policy_lib.build(p_cfg, args.seed), BRIDGE_V2_STATS)
+
+    # One observation, in each model's native image size (the verifier would resize any camera frame).
+    p_image = rng.integers(0, 256, (1, p_cfg.image_size, p_cfg.image_size, 3), dtype=np.uint8)
+    state = np.zeros((1, 7), np.float32)
+    # Per-episode constants (prompt, instruction) live on the device, as a control loop would cache
+    # them; in the RoboMonkey step the images and state come from the host every call.
+    instr = jax.device_put(encode_instructions([INSTRUCTION], p_cfg.max_instruction_len))
+    p_image_dev = jax.device_put(p_image)
+
+    machine = {"backend": device.platform, "device": f"{device.platform}: {device.device_kind}",
+               "host": f"{platform.machine()}, {os.cpu_count()} cores, {cpu_model()}",
+               "load_avg_start": os.getloadavg(),
+               "jax": jax.__version__}
+    result = {"args": vars(args), "machine": machine,
+              "verifier": {"preset": args.verifier_preset, "params": count_params(abstract_verifier(v_cfg)),
+                           "dtype": dtype, "tokenizer": v_cfg.tokenizer, "image_size": v_cfg.vit.image_size,
+                           "prefix_tokens": int(prompt.prefix_mask.sum()) + v_cfg.vit.num_patches
+                           + int(v_cfg.vit.select_feature == "cls_patch"),
+                           "suffix_text_tokens": int(prompt.suffix_ids.shape[0]),
+                           "prompt_cut_to": {"text_after_image": args.prefix_text_tokens,
+                                             "suffix": args.suffix_tokens},
+                           "build_s": v_build_s},  # fp32 build + check + cast, in a bf16 run
+              "policy": {"preset": args.policy_preset,
+                         "params": policy_lib.count_params(nnx.merge(sampler.graphdef, sampler.state)),
+                         "image_size": p_cfg.image_size, "temperature": 1.0},
+              "rows": []}
+    rows = result["rows"]
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+
+    def save():  # after every row, so an interrupted or crashed run keeps what it measured
+        with open(out, "w") as f:
+            json.dump(result, f, indent=2)
+
+    checks.append(check_scoring(v_graphdef, v_state, v_image_dev, prompt_dev, check_tokens, dtype))
+    result["check"] = {"compared": f"Verifier.__call__ on [1, {args.num_candidates}, 7] (one call, prefix-shared KV "
+                                   f"cache; the function timed below) vs Verifier.score_full on each [1, 1, 7] alone "
+                                   f"(the whole sequence, no cache)", "runs": checks}
+    rounding = None
+    if len(checks) == 2 and "shared_rewards" in checks[0]:
+        # How far rounding to the bench dtype moves the scores of the same weights: the bf16 yardstick.
+        r32, rlow = np.asarray(checks[0]["shared_rewards"]), np.asarray(checks[1]["shared_rewards"])
+        rounding = float(np.abs(rlow - r32).max())
+        result["check"][f"{dtype}_vs_float32"] = {"max_abs_diff": rounding,
+                                                  "argmax_agrees": bool(np.argmax(rlow) == np.argmax(r32))}
+    for c in checks:
+        if "error" not in c:
+            judge(c, rounding)
+        print("check: " + json.dumps({k: v for k, v in c.items() if k != "shared_rewards"}), file=sys.stderr)
+    result["check"]["passed"] = all(c.get("passed", False) for c in checks)
+    save()
+
+    key = jax.random.key(args.seed)
+    if "policy" in parts:
+        obs = {"image": p_image_dev, "state": jax.device_put(state)}
+        sweep("policy", batches, lambda b: measure(
+            lambda: jax.block_until_ready(sampler.sample(key, obs, instr, b, 1.0)), args.repeats), rows, save)
+
+    if "verifier" in parts:
+        def verifier_row(b):
+            tokens = jax.device_put(rng.integers(vocab - 256, vocab, (1, b, 7)).astype(np.int32))
+            return measure(lambda: jax.block_until_ready(
+                _score_shared(v_graphdef, v_state, v_image_dev, prompt_dev, tokens)), args.repeats)
+
+        sweep("verifier", batches, verifier_row, rows, save)
+
+    if "robomonkey" in parts:
+        step = make_robomonkey_step(sampler.graphdef, v_graphdef, vocab, args.num_samples, args.num_candidates)
+
+        def robomonkey_row(_):
+            # np.asarray waits for the action and copies it to the host: the robot's view of a step.
+            r = measure(lambda: np.asarray(step(sampler.state, v_state, key, p_image, v_image, state, instr,
+                                                prompt_dev)), args.repeats)
+            return {**r, "num_samples": args.num_samples, "num_candidates": args.num_candidates,
+                    "hz": 1e3 / r["median_ms"]}
+
+        sweep("robomonkey", [1], robomonkey_row, rows, save)
+
+    machine["load_avg_end"] = os.getloadavg()
+    save()
+    print(markdown(result))
+    print(f"wrote {out}", file=sys.stderr)
+    if not result["check"]["passed"]:  # an fp32 check skipped for memory counts as not passed
+        print("bench_latency: prefix-shared scores disagree with full-sequence scoring (see 'check')", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
