@@ -60,7 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from rmjax import compile_cache
+
     args = build_parser().parse_args(argv)
+    compile_cache.enable()
     try:
         return args.func(args)
     except UserError as e:

@@ -11,7 +11,6 @@ Wilson interval, mean steps), `OUT/report.md` with a table and `OUT/success.png`
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import sys
@@ -72,14 +71,6 @@ class EvalConfig:
                               f"(got {self.lookahead})")
 
 
-def _verifier_config(run_dir: str) -> dict:
-    path = os.path.join(run_dir, "config.json")
-    if not os.path.exists(path):
-        raise ConfigError(f"verifier run {run_dir!r} has no config.json; is it a folder written by 'rmjax verifier train'?")
-    with open(path) as f:
-        return json.load(f)
-
-
 def check_verifier_fits(run_dir: str, policy) -> None:
     """Stop before any compile when the verifier cannot judge this policy's actions or frames.
 
@@ -89,8 +80,9 @@ def check_verifier_fits(run_dir: str, policy) -> None:
     """
     from data_pipeline.loader import load_stats
     from rmjax.actions import ActionStats
+    from rmjax.train import read_run_config
 
-    resolved = _verifier_config(run_dir)
+    resolved = read_run_config(run_dir)
     loader = resolved.get("loader") or {}
     stats_dir = loader.get("stats_dir") or loader.get("prefs_dir")
     if "action_stats" in resolved:  # what `rmjax verifier train` records; older runs name their prefs folder
@@ -118,9 +110,9 @@ def verifier_scorer(run_dir: str, stats, instruction: str):
     from experiments.verifier_cli import verifier_task
     from rmjax import config as config_lib
     from rmjax.models.verifier import VerifierConfig, prompt_builder
-    from rmjax.train import TrainConfig, load_trained
+    from rmjax.train import TrainConfig, load_trained, read_run_config
 
-    resolved = _verifier_config(run_dir)
+    resolved = read_run_config(run_dir)
     model_cfg = VerifierConfig.from_dict(resolved["model"])
     train_cfg = config_lib.from_dict(TrainConfig, resolved["train"])
     model = load_trained(verifier_task(model_cfg, train_cfg.seed), train_cfg, run_dir)
@@ -213,15 +205,24 @@ def plot(metrics: dict, path: str) -> None:
     plt.close(fig)
 
 
-def evaluate(cfg: EvalConfig, out: str) -> dict:
+def start(policy_run: str, verifier_run: str | None, out: str, cfg) -> tuple:
+    """Load the policy, check the verifier against it (before any compile), save the resolved config.
+
+    Returns (policy, make_score) with make_score(instruction) -> score_fn, or None without a verifier.
+    """
     from rmjax.policy_io import load_policy
 
-    policy = load_policy(cfg.policy)
-    if cfg.verifier:
-        check_verifier_fits(cfg.verifier, policy)
-    make_score = (lambda instruction: verifier_scorer(cfg.verifier, policy.stats, instruction)) if cfg.verifier else None
+    policy = load_policy(policy_run)
+    if verifier_run:
+        check_verifier_fits(verifier_run, policy)
+    make_score = (lambda instruction: verifier_scorer(verifier_run, policy.stats, instruction)) if verifier_run else None
     os.makedirs(out, exist_ok=True)
     atomic_write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
+    return policy, make_score
+
+
+def evaluate(cfg: EvalConfig, out: str) -> dict:
+    policy, make_score = start(cfg.policy, cfg.verifier, out, cfg)
     metrics = {task: run_task(task, cfg, policy, make_score) for task in cfg.tasks}
     atomic_write_json(os.path.join(out, "metrics.json"), metrics)
     plot(metrics, os.path.join(out, "success.png"))

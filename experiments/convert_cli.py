@@ -39,9 +39,8 @@ def register(groups) -> None:
             "Convert a LLaVA-1.5 Hugging Face checkpoint (config.json + model.safetensors or a sharded "
             "model.safetensors.index.json; CLIP vision tower, 2-layer GELU projector, LLaMA decoder) into RUN: "
             "RUN/config.json and an orbax checkpoint at step 0, the layout 'rmjax verifier train' writes, so "
-            "'rmjax eval sim --verifier RUN' scores with it. Tensors are streamed one at a time. The JSON summary "
-            "names the --config/--set flags that rebuild this model in 'rmjax verifier train'; to train on from "
-            "the converted weights, copy RUN/checkpoints into a new --run folder and pass those flags. "
+            "'rmjax eval sim --verifier RUN' scores with it. Tensors are streamed one at a time. To train on from "
+            "the converted weights: 'rmjax verifier train --init RUN --prefs PREFS --run NEW'. "
             "Bad input (missing shard, shape mismatch, unknown architecture) exits with code 2."))
     p.add_argument("--hf-dir", required=True, help="the checkpoint folder (config.json, *.safetensors, tokenizer.json, "
                                                    "preprocessor_config.json)")

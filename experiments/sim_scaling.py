@@ -16,7 +16,7 @@ import os
 
 import numpy as np
 
-from experiments.closed_loop import EvalConfig, check_verifier_fits, run_task, verifier_scorer
+from experiments.closed_loop import EvalConfig, run_task, start
 from experiments.scaling_law import fit_power_law
 from rmjax.errors import ConfigError
 from rmjax.fileio import atomic_write_figure, atomic_write_json, atomic_write_text
@@ -111,14 +111,7 @@ def report(payload: dict, cfg: SimSweepConfig) -> str:
 
 def sweep(cfg: SimSweepConfig, out: str) -> dict:
     """Run every K̂, write the outputs atomically; returns sim_scaling.json's content."""
-    from rmjax.policy_io import load_policy
-
-    policy = load_policy(cfg.policy)
-    if cfg.verifier:
-        check_verifier_fits(cfg.verifier, policy)
-    make_score = (lambda instruction: verifier_scorer(cfg.verifier, policy.stats, instruction)) if cfg.verifier else None
-    os.makedirs(out, exist_ok=True)
-    atomic_write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
+    policy, make_score = start(cfg.policy, cfg.verifier, out, cfg)
     rows = [run_task(cfg.task, cfg.eval_config(k), policy, make_score)[cfg.selector] for k in cfg.ks]
     ks = np.array(cfg.ks)
     rate = np.array([r["success_rate"] for r in rows])

@@ -55,7 +55,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     train_items, model_items = split_overrides(args.set)
     cfg = config_lib.apply_overrides(TrainConfig(), train_items)
-    model_cfg = config_lib.apply_overrides(verifier_preset(args.config), model_items)
+    if bool(args.config) == bool(args.init):
+        raise ConfigError("give exactly one of --config PRESET (random weights) and --init RUN (pretrained weights)")
+    if args.init:
+        from rmjax.models.verifier import VerifierConfig
+        from rmjax.train import read_run_config
+
+        base = VerifierConfig.from_dict(read_run_config(args.init)["model"])
+    else:
+        base = verifier_preset(args.config)
+    model_cfg = config_lib.apply_overrides(base, model_items)
     size = (model_cfg.vit.image_size, model_cfg.vit.image_size)
     if cfg.groups_per_batch % jax.process_count():
         raise ConfigError(f"groups_per_batch {cfg.groups_per_batch} must divide over {jax.process_count()} processes")
@@ -68,11 +77,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
                    if args.eval_prefs else None)
     task = verifier_task(model_cfg, cfg.seed)
     last = fit(task, cfg, args.run, resolved(cfg, model=model_cfg, loader=loader, eval_loader=eval_loader,
-                                              preset=args.config,
+                                              preset=args.config, init_from=os.path.abspath(args.init) if args.init else None,
                                               action_stats=load_stats(loader.prefs_dir).to_dict()),
                lambda: iter(make_loader(loader)),
                (lambda: iter(make_loader(eval_loader))) if eval_loader else None,
-               progress=not args.no_progress and sys.stderr.isatty())
+               progress=not args.no_progress and sys.stderr.isatty(),
+               init_from=os.path.abspath(args.init) if args.init else None)
     print(json.dumps({"run": args.run, **last}))
     return 0
 
@@ -91,7 +101,11 @@ def register(groups) -> None:
             "command resumes from RUN's last checkpoint at the exact next batch; a different config in RUN is an "
             "error (exit 2). SIGTERM saves a checkpoint and exits 0. Metrics: RUN/metrics.jsonl and TensorBoard "
             "event files in RUN/tensorboard."))
-    tr.add_argument("--config", required=True, choices=("tiny", "small", "1b", "llava-7b"), help="model preset")
+    tr.add_argument("--config", choices=("tiny", "small", "1b", "llava-7b"),
+                    help="model preset (random initial weights); or give --init")
+    tr.add_argument("--init", metavar="RUN",
+                    help="start from the model and weights of RUN's newest checkpoint (a run of 'rmjax convert llava' "
+                         "or an earlier training run): its model config, a fresh optimizer and step count")
     tr.add_argument("--prefs", required=True, help="preference folder from 'rmjax prefs generate'")
     tr.add_argument("--run", required=True, help="run directory (created, or resumed)")
     tr.add_argument("--eval-prefs", help="held-out preference folder for pairwise accuracy")

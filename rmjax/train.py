@@ -305,8 +305,11 @@ def _to_device(batch: dict, shardings: dict) -> dict:
 
 def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
         make_batches: Callable[[], StatefulBatches], make_eval_batches: Callable[[], Iterator[dict]] | None = None,
-        progress: bool = True, devices=None) -> dict:
+        progress: bool = True, devices=None, init_from: str | None = None) -> dict:
     """Train for `cfg.steps` steps in `run_dir`, resuming from its latest checkpoint.
+
+    A new run starts from the model weights of `init_from`'s newest checkpoint when given (a run of
+    `rmjax convert llava` or an earlier training run), with a fresh optimizer, step count and data order.
 
     `make_batches()` returns a fresh stateful iterator of host batches (dict of numpy arrays with
     a leading group dim G); `make_eval_batches()` a fresh iterator over held-out batches.
@@ -327,6 +330,11 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
         start, state, loader_state, _ = restored
         if loader_state is not None:
             batches.set_state(loader_state)
+    elif init_from:
+        # (model, optimizer): the model's leaves from init_from, the fresh optimizer's kept.
+        pretrained = restore_newest(init_from, state)
+        model_leaves = jax.tree.leaves(pretrained[0])
+        state = jax.tree.unflatten(jax.tree.structure(state), model_leaves + jax.tree.leaves(state)[len(model_leaves):])
     first = task.prepare(next(batches))
     train_step, batch_sh = make_train_step(task, cfg, graphdef, shardings, mesh, first)
     eval_step = make_eval_step(task, cfg, graphdef, shardings, batch_sh) if make_eval_batches else None
@@ -393,24 +401,40 @@ def resolved(train_cfg: TrainConfig, **others) -> dict:
     return out
 
 
+def read_run_config(run_dir: str) -> dict:
+    """RUN/config.json of a run (`rmjax verifier train` or `rmjax convert llava`)."""
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        raise ConfigError(f"run {run_dir!r} has no config.json; is it a folder written by 'rmjax verifier train' "
+                          f"or 'rmjax convert llava'?")
+    with open(path) as f:
+        return json.load(f)
+
+
+def restore_newest(run_dir: str, abstract_state):
+    """The state of `run_dir`'s newest readable checkpoint, placed like `abstract_state`; nothing is moved."""
+    folder = os.path.join(os.path.abspath(run_dir), "checkpoints")
+    if not os.path.isdir(folder):
+        raise ConfigError(f"{run_dir!r} has no checkpoints (train one with 'rmjax verifier train' or convert one "
+                          f"with 'rmjax convert llava')")
+    manager = ocp.CheckpointManager(folder)
+    try:
+        for step in sorted(manager.all_steps(), reverse=True):
+            try:
+                restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state)))
+                return restored["state"]
+            except Exception as e:  # same policy as `Run.restore_latest`, without moving anything
+                print(f"rmjax: warning: checkpoint {step} in {run_dir} cannot be restored ({type(e).__name__}: "
+                      f"{str(e)[:200]}); trying the one before", file=sys.stderr)
+    finally:
+        manager.close()
+    raise ConfigError(f"{run_dir!r} holds no checkpoint that fits this model (a different config?)")
+
+
 def load_trained(task: Task, cfg: TrainConfig, run_dir: str, devices=None) -> nnx.Module:
     """The model of `run_dir`'s newest readable checkpoint (written by `fit` with `cfg`), for inference."""
     devices = list(jax.devices() if devices is None else devices)[:1]
     mesh = make_mesh(1, 1, 1, devices=devices)
     graphdef, state, _ = build_state(task, cfg, mesh)
-    folder = os.path.join(os.path.abspath(run_dir), "checkpoints")
-    if not os.path.isdir(folder):
-        raise ConfigError(f"{run_dir!r} has no checkpoints (train one with 'rmjax verifier train')")
-    manager = ocp.CheckpointManager(folder)
-    try:
-        for step in sorted(manager.all_steps(), reverse=True):
-            try:
-                restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(state)))
-                model, _ = nnx.merge(graphdef, restored["state"])
-                return model
-            except Exception as e:  # same policy as `Run.restore_latest`, without moving anything
-                print(f"rmjax: warning: checkpoint {step} in {run_dir} cannot be restored ({type(e).__name__}); "
-                      f"trying the one before", file=sys.stderr)
-    finally:
-        manager.close()
-    raise ConfigError(f"{run_dir!r} holds no readable checkpoint")
+    model, _ = nnx.merge(graphdef, restore_newest(run_dir, state))
+    return model

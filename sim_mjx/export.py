@@ -75,7 +75,8 @@ def export_demos(tasks: Sequence[str], episodes: int, out: str, image_size: int 
 
     def all_episodes():
         for i, task in enumerate(tasks):
-            yield from demo_episodes(task, episodes, seed + 1000 * i, image_size, min(batch_size, episodes),
-                                     progress=progress)
+            # The full batch even when fewer episodes are wanted: one compiled program per batch size, shared
+            # with every other command that steps this env at that size (a compile costs minutes on a CPU).
+            yield from demo_episodes(task, episodes, seed + 1000 * i, image_size, batch_size, progress=progress)
 
     return write_rlds(out, {"train": all_episodes()}, bridge_features((image_size, image_size)))

@@ -57,3 +57,25 @@ def test_a_verifier_larger_than_the_policy_frames_is_refused(tmp_path):
 def test_cli_bad_sweep_k_is_exit_2(capsys):
     assert cli.main(["sweep", "sim", "--task", "put_carrot_on_plate", "--policy", "P", "--k", "4,2", "--out", "O"]) == 2
     assert "--k must be increasing" in capsys.readouterr().err
+
+
+def test_failure_rate_power_law_recovers_a_and_b_and_skips_zeros():
+    from experiments.sim_scaling import fit_failure
+
+    ks = np.array([1, 2, 4, 8, 16])
+    failure = 0.9 * ks.astype(float) ** -0.35
+    fit = fit_failure(ks, np.concatenate([failure[:4], [0.0]]))  # all 16 succeeded: log 0 is left out
+    assert fit["points"] == 4 and fit["a"] == pytest.approx(0.9) and fit["b"] == pytest.approx(-0.35)
+    assert fit["r2"] == pytest.approx(1.0)
+    assert fit_failure(ks, np.array([0.5, 0, 0, 0, 0])) is None
+
+
+def test_sim_sweep_config_is_checked_before_any_compile():
+    from experiments.sim_scaling import SimSweepConfig
+
+    with pytest.raises(ConfigError, match="--selector must be one of"):
+        SimSweepConfig(task="put_carrot_on_plate", policy="P", selector="greedy")
+    with pytest.raises(ConfigError, match="need --verifier"):
+        SimSweepConfig(task="put_carrot_on_plate", policy="P", selector="robomonkey")
+    with pytest.raises(ConfigError, match="unknown tasks"):
+        SimSweepConfig(task="juggle", policy="P")

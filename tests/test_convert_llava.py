@@ -276,9 +276,9 @@ def test_verifier_scorer_and_continued_training(hf, tmp_path):
                             actions.encode(raw, cfg.vocab_size)))
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
 
-    # Continued training: the converted step 0 seeds a new run, which `fit` resumes and trains on.
+    # Continued training: a new run starts from the converted weights (`rmjax verifier train --init RUN`).
+    assert summary["continue_training"].startswith(f"rmjax verifier train --init {run} ")
     new = tmp_path / "train"
-    shutil.copytree(os.path.join(run, "checkpoints"), new / "checkpoints")
     train_cfg = TrainConfig(steps=2, groups_per_batch=2, log_every=1, checkpoint_every=1, async_checkpoints=False)
 
     class Batches:
@@ -299,7 +299,7 @@ def test_verifier_scorer_and_continued_training(hf, tmp_path):
             self.i = int(state)
 
     last = fit(verifier_task(cfg, 0), train_cfg, str(new), resolved(train_cfg, model=cfg), Batches, progress=False,
-               devices=jax.devices()[:1])
+               devices=jax.devices()[:1], init_from=run)
     assert last["step"] == 2 and np.isfinite(last["loss"])
     trained, _ = _load_with(str(new), cfg, train_cfg)
     # Only the adapters and the head moved (LoRA run); the converted base weights are as imported.
@@ -486,3 +486,10 @@ def test_bfloat16_weights(hf, tmp_path):
     from safetensors.numpy import load_file
     ref = load_file(os.path.join(single, "model.safetensors"))["language_model.model.layers.1.mlp.down_proj.weight"]
     np.testing.assert_array_equal(np.asarray(kernel), ref.T.astype(jnp.bfloat16))
+
+
+def test_verifier_train_takes_exactly_one_of_config_and_init(tmp_path, capsys):
+    argv = ["verifier", "train", "--prefs", str(tmp_path), "--run", str(tmp_path / "r")]
+    assert main(argv) == 2 and "exactly one of --config" in capsys.readouterr().err
+    assert main(argv + ["--config", "tiny", "--init", str(tmp_path)]) == 2
+    assert main(argv + ["--init", str(tmp_path / "missing")]) == 2 and "has no config.json" in capsys.readouterr().err

@@ -485,7 +485,4 @@ def convert(hf_dir: str, out: str, *, lora_adapter: str | None = None, lora_mode
             dataclasses.asdict(model_cfg.lora), "lora_mode": source["lora_mode"], "tokenizer": model_cfg.tokenizer,
             "reward_head": source["reward_head"] or f"random N(0, 0.02), seed {seed}",
             "image_token_id": source["image_token_id"], "train_preset": preset, "train_overrides": overrides,
-            "continue_training": None if preset is None else (
-                f"mkdir -p NEW && cp -r {shlex.quote(os.path.join(out, 'checkpoints'))} NEW/ && rmjax verifier train "
-                f"--config {preset} " + "".join(f"--set {shlex.quote(i)} " for i in overrides) +
-                "--prefs PREFS --run NEW")}
+            "continue_training": f"rmjax verifier train --init {shlex.quote(out)} --prefs PREFS --run NEW"}
