@@ -1,0 +1,799 @@
+"""Every benchmark of the earlier issues in one command, on whatever accelerator `jax.devices()` finds,
+each beside the floor its FLOPs and bytes allow and a peer timed in the same run.
+
+    python experiments/bench_suite.py [--quick] [--only score,train,sim,scaling,prefs] [--out DIR]
+        [--timeout SECONDS] [--budget SECONDS] [--byte-prompt] [--no-fp32-check] [--peak h100|h200] [--rebuild]
+
+Smoke run on a CPU (tiny presets, small sizes; a few minutes):
+
+    .venv/bin/python experiments/bench_suite.py --quick --out /tmp/bench_quick
+
+One GPU (paper-scale shapes). The whole suite takes longer than one 10-minute call, so split it
+with --only; each call merges its paths into DIR/bench.json (bring DIR back between calls):
+
+    python experiments/bench_suite.py --out experiments/results/suite_h100 --only score --budget 560
+    python experiments/bench_suite.py --out experiments/results/suite_h100 --only train --budget 560
+    python experiments/bench_suite.py --out experiments/results/suite_h100 --only train_lora --budget 560
+    python experiments/bench_suite.py --out experiments/results/suite_h100 --only sim,prefs,scaling --budget 560
+
+Re-make the table from stored results (e.g. after changing a floor), running nothing:
+
+    python experiments/bench_suite.py --out DIR --rebuild [--peak h100]
+
+Writes DIR/bench.json (every path's measured figures, floors, ratios, targets, peers, errors and the
+raw output of each benchmark under `raw`) and DIR/bench.md (the table). DIR/raw/*.json are the
+benchmarks' own outputs; DIR/logs/*.log their stderr. A rerun with --only replaces those paths
+and keeps the others already in DIR/bench.json.
+
+Paths, and which existing benchmark each runs (nothing is re-implemented here):
+- score:   verifier scoring, llava-7b, 16 candidates (latency) and 128 (throughput):
+           `bench_latency.py --parts verifier`; peer `bench_peers.py forward` (HF transformers +
+           PyTorch, K full sequences);
+- train, train_lora: verifier training step, 1b (full fine-tuning) and llava-7b + LoRA r=512,
+           grouped vs per-pair at K = 8, G = 8: `bench_train.inputs/make_step/time_step`; peer
+           `bench_peers.py train` (per-pair, AdamW, backward); two paths so each fits one call;
+- sim:     MJX physics steps/s and 64x64 frames/s at 4,096 envs: `bench_sim.bench_mjx`; peer CPU
+           MuJoCo on the same scene (`bench_peers.py sim` = `bench_sim.bench_cpu_mujoco`);
+- scaling: the scaling-law sweep at paper scale (1,000 tuples x 10,000 samples x the random,
+           policy and Gaussian samplers), wall time of `scaling_law.run_sweep` on in-memory
+           synthetic tuples with a random-weight `small` policy (no RLDS, so no TensorFlow);
+- prefs:   preference generation on the device (`bench_prefs.device_throughput`: sample N = 64,
+           k-means to K = 8) with a random-weight `small` policy, comparisons/s -> hours for 20M.
+
+Every benchmark runs in its own subprocess (JAX and PyTorch each reserve the GPU's memory, and an
+out-of-memory or a crash then ends only that process); each path is also wrapped in try/except
+here, so a failure is recorded in bench.json with its error and the suite goes on.
+
+Floors. floor = max(FLOPs / peak FLOP/s, bytes / peak bandwidth): the least time the work can
+take on this device; ratio = measured time / floor (>= 1; 1 would be the roofline). Peaks: H100
+SXM 989 TFLOP/s bf16 dense, 3.35 TB/s HBM; H200 989 TFLOP/s, 4.8 TB/s; for fp32 work, 495 TFLOP/s
+TF32 dense where it is matmuls (policy sampling; XLA's default precision on GPU) and 67 TFLOP/s
+fp32 for MJX physics and the ray-caster. On a CPU there is no peak table: floors read n/a.
+- verifier (score, train): FLOPs counted from the model's shapes (`verifier_work`): every matmul
+  of the ViT, projector and decoder (+ LoRA), attention as 2*H*hd multiply-adds per (query, key)
+  pair with causal masks counted as half; training = forward + backward (3x forward for full
+  fine-tuning; under LoRA the frozen ViT/projector run forward only and frozen decoder weights
+  need only input gradients). Bytes: the weights read once (twice in training, plus gradient and
+  Adam traffic of the trainable ones), the prefix KV cache written and read, the residual stream
+  written and read once per layer.
+- sim, prefs, scaling: FLOPs from XLA's cost analysis of the compiled function (one physics step
+  for sim: the substep loop's body would otherwise count once; loops inside are still counted
+  once, so these floors are low); bytes = the function's argument + result sizes, the least it can
+  move. MFU in the train rows = counted model FLOPs / step time / bf16 peak.
+Prompt lengths: LLaMA-like by default (`bench_latency.py --llama-lengths`: what a converted LLaVA
+checkpoint's tokenizer gives); `--byte-prompt` times the built-in byte tokenizer's (about 4x longer).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+import traceback
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+HERE = os.path.join(ROOT, "experiments")
+PATHS = ("score", "train", "train_lora", "sim", "scaling", "prefs")
+
+# Vendor figures (dense, no sparsity). fp32 = non-tensor-core FMA throughput.
+PEAKS = {
+    "h100": {"bf16": 989e12, "tf32": 494.7e12, "fp32": 66.9e12, "hbm": 3.35e12, "name": "H100 SXM"},
+    "h200": {"bf16": 989e12, "tf32": 494.7e12, "fp32": 66.9e12, "hbm": 4.8e12, "name": "H200"},
+}
+# Targets of the earlier issues (BENCHMARKS.md), with the paper's figure where there is one.
+TARGETS = {
+    "score16": "<= 40 ms (paper 350 ms)", "score128": ">= 1,000 actions/s (paper 51/s)",
+    "train_mfu": "MFU >= 45%", "train_ratio": "grouped >= 10x per-pair",
+    "physics": ">= 1M physics steps/s at 4,096+ envs", "frames": ">= 100k frames/s",
+    "scaling": "none set", "prefs": "20M comparisons <= 1 h (>= 5,556/s)",
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# Sizes per mode
+
+
+def sizes(quick: bool) -> dict:
+    """Everything that differs between the paper-scale run and the CPU smoke run."""
+    if quick:
+        return {"verifier": "tiny", "policy": "tiny", "score_batches": "16,128", "repeats": 3,
+                "train": {"preset": "tiny", "lora_rank": 0}, "train_lora": {"preset": "tiny", "lora_rank": 8},
+                "groups": 2, "k": 8, "steps": 2, "sim_batch": 16, "sim_seconds": 1.0, "cpu_envs": 4,
+                "tuples": 20, "samples": 256, "chunk": 128, "sweep_batch": 10, "bootstrap": 100,
+                "prefs_n": 16, "prefs_k": 8, "prefs_batch": 16, "prefs_iters": 3}
+    return {"verifier": "llava-7b", "policy": "small", "score_batches": "16,128", "repeats": 10,
+            "train": {"preset": "1b", "lora_rank": 0}, "train_lora": {"preset": "llava-7b", "lora_rank": 512},
+            "groups": 8, "k": 8, "steps": 3, "sim_batch": 4096, "sim_seconds": 3.0, "cpu_envs": 16,
+            "tuples": 1000, "samples": 10000, "chunk": 1000, "sweep_batch": 50, "bootstrap": 1000,
+            "prefs_n": 64, "prefs_k": 8, "prefs_batch": 1024, "prefs_iters": 10}
+
+
+# ---------------------------------------------------------------------------------------------
+# Counting the verifier's work from its shapes
+
+
+def _decoder_macs(d) -> tuple[int, int]:
+    """Multiply-adds per token of one decoder layer's matmuls, and of its k/v projections alone."""
+    kv = 2 * d.width * d.num_kv_heads * d.hd
+    return d.width * d.num_heads * d.hd + kv + d.num_heads * d.hd * d.width + 3 * d.width * d.mlp_dim, kv
+
+
+def _lora_macs(d, lora) -> int:
+    """Extra multiply-adds per token per layer of unmerged adapters: r (in + out) per target."""
+    if lora is None:
+        return 0
+    q, kv = d.num_heads * d.hd, d.num_kv_heads * d.hd
+    shapes = {"q": (d.width, q), "k": (d.width, kv), "v": (d.width, kv), "o": (q, d.width),
+              "gate": (d.width, d.mlp_dim), "up": (d.width, d.mlp_dim), "down": (d.mlp_dim, d.width)}
+    return sum(lora.rank * (i + o) for t, (i, o) in shapes.items() if t in lora.targets)
+
+
+def _vit_macs(v, d_model: int) -> int:
+    """One image: patch embedding, the blocks that are run (CLS + patches), the projector."""
+    n, w = v.num_patches + 1, v.width
+    block = n * (4 * w * w + 2 * w * v.mlp_dim) + 2 * n * n * w
+    patch_embed = v.num_patches * 3 * v.patch_size ** 2 * w
+    return patch_embed + v.num_used_layers * block + v.num_tokens * (w + d_model) * d_model
+
+
+def verifier_work(cfg, prefix: int, suffix: int, *, groups: int, k: int, formulation: str, train: bool,
+                  trainable: int = 0, params: int = 0) -> dict:
+    """FLOPs and least bytes of one call: `formulation` "shared" (prefix once per group, K suffix
+    rows over its cache) or "per-pair" (G*K/2 pairs, each two full sequences, the image encoded
+    once per pair, as bench_train does). `prefix` = image + text tokens, `suffix` = 7 + suffix text."""
+    d, n_l = cfg.decoder, cfg.decoder.num_layers
+    lin, kv = _decoder_macs(d)
+    att = 2 * d.num_heads * d.hd  # per (query, key) pair: q.k and p.v
+    causal = lambda n: n * (n + 1) / 2  # noqa: E731
+    t, s = prefix, suffix
+    if formulation == "shared":
+        # prefill skips the last layer's output (only its keys/values are needed)
+        dec_lin = groups * ((n_l - 1) * t * lin + t * kv) + groups * k * n_l * s * lin
+        attn = groups * (n_l - 1) * att * causal(t) + groups * k * n_l * att * (s * t + causal(s))
+        tokens, images, cached = groups * t + groups * k * s, groups, groups * t
+    else:
+        rows = groups * k
+        dec_lin = rows * n_l * (t + s) * lin
+        attn = rows * n_l * att * causal(t + s)
+        tokens, images, cached = rows * (t + s), groups * k // 2, 0
+    vit = images * _vit_macs(cfg.vit, d.width)
+    lora = tokens * n_l * _lora_macs(d, cfg.lora)
+    c_item = 2 if cfg.dtype == "bfloat16" else 4
+    p_item = 2 if cfg.param_dtype == "bfloat16" else 4
+    kv_bytes = 2 * cached * n_l * kv // d.width * c_item  # the cache, written then read
+    resid = 2 * tokens * d.width * n_l * c_item
+    if not train:
+        flops = 2 * (vit + dec_lin + attn + lora)
+        nbytes = params * c_item + kv_bytes + resid
+    else:
+        if cfg.lora is None:  # every weight gets input and weight gradients
+            flops = 3 * 2 * (vit + dec_lin + attn)
+        else:  # frozen tower and projector: forward only; frozen decoder weights: input gradients only
+            flops = 2 * (vit + 2 * dec_lin + 3 * attn + 3 * lora)
+        # weights read forward and backward; per trainable weight: gradient written + read, Adam
+        # moments read + written, the new value written; activations saved and read back.
+        nbytes = 2 * params * p_item + 7 * trainable * p_item + kv_bytes + 2 * resid
+    return {"flops": float(flops), "bytes": float(nbytes), "tokens": int(tokens)}
+
+
+def floor_s(flops: float, nbytes: float, peak: dict | None, unit: str) -> float | None:
+    if peak is None:
+        return None
+    return max(flops / peak[unit], nbytes / peak["hbm"])
+
+
+def device_peak(device: dict) -> dict | None:
+    kind = device.get("device_kind", "").lower()
+    if device.get("platform") == "cpu":
+        return None
+    return next((v for k, v in PEAKS.items() if k in kind), None)
+
+
+# ---------------------------------------------------------------------------------------------
+# Workers: each runs in its own process (`--worker NAME`), writes DIR/raw/NAME.json
+
+
+def compiled_cost(jitted, *args) -> dict:
+    """XLA's counted FLOPs and bytes of `jitted(*args)`, and its argument / result sizes."""
+    compiled = jitted.lower(*args).compile()
+    ca = compiled.cost_analysis()
+    ca = (ca[0] if isinstance(ca, (list, tuple)) else ca) or {}
+    out = {"flops": float(ca.get("flops", 0.0)), "bytes_accessed": float(ca.get("bytes accessed", 0.0))}
+    try:
+        ma = compiled.memory_analysis()
+        out.update(arg_bytes=int(ma.argument_size_in_bytes), out_bytes=int(ma.output_size_in_bytes))
+    except Exception:  # noqa: BLE001 -- not every backend reports it; fall back below
+        import jax
+
+        out.update(arg_bytes=int(sum(x.nbytes for x in jax.tree.leaves(args) if hasattr(x, "nbytes"))), out_bytes=0)
+    return out
+
+
+def is_oom(err: BaseException) -> bool:
+    text = str(err)
+    return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
+
+
+def worker_train(args, sz) -> dict:
+    """bench_train's grouped and per-pair steps for the path's preset (`sz["train"]` or `sz["train_lora"]`),
+    with this suite's dtypes, remat and prompt lengths."""
+    import jax
+
+    from experiments import bench_train
+    from experiments.bench_latency import LLAMA_SUFFIX_TOKENS, LLAMA_TEXT_TOKENS, shorten_prompt
+    from rmjax.models.lora import LoRAConfig, trainable_filter
+    from rmjax.models.verifier import abstract_verifier, count_params, verifier_preset
+
+    gpu = jax.devices()[0].platform != "cpu"
+    rows = []
+    for spec in [sz[args.worker]]:
+        preset, rank = spec["preset"], spec["lora_rank"]
+        big = preset in ("1b", "llava-7b")
+        # 7B under LoRA: the frozen base in bf16 (14 GB, not 28), as the paper trains in bf16;
+        # full fine-tuning keeps fp32 master weights. Remat on the big presets: per-pair at 7B
+        # stores G*K full sequences of attention otherwise (the 1b try without it needed 94 GiB).
+        cfg = verifier_preset(preset, dtype="bfloat16" if gpu else "float32",
+                              param_dtype="bfloat16" if (gpu and rank) else "float32",
+                              lora=LoRAConfig(rank=rank, alpha=rank / 4) if rank else None, remat=big)
+        images, prompt, tokens, nrmse = bench_train.inputs(cfg, sz["groups"], sz["k"])
+        if not args.byte_prompt:
+            prompt = shorten_prompt(prompt, LLAMA_TEXT_TOKENS, LLAMA_SUFFIX_TOKENS)
+        abstract = abstract_verifier(cfg)
+        base = {"preset": preset, "lora_rank": rank, "config": cfg.to_dict(), "groups": sz["groups"], "k": sz["k"],
+                "params": count_params(abstract), "trainable": count_params(abstract, trainable_filter(cfg.lora)),
+                "prefix_tokens": int(prompt.prefix_mask[0].sum()) + cfg.vit.num_tokens,
+                "suffix_tokens": 7 + int(prompt.suffix_ids.shape[0])}
+        for mode in ("grouped", "per-pair"):
+            row = {**base, "mode": mode}
+            step = state = None
+            try:
+                step, state, _ = bench_train.make_step(cfg, mode)
+                dt, flops, loss = bench_train.time_step(step, state, (images, prompt, tokens, nrmse), sz["steps"])
+                g, k = sz["groups"], sz["k"]
+                comps = g * k * (k - 1) // 2 if mode == "grouped" else g * k // 2
+                row.update(step_s=dt, comparisons=comps, comparisons_per_s=comps / dt, xla_flops=flops, loss=loss)
+            except Exception as e:  # noqa: BLE001 -- one OOM row must not end the others
+                if not is_oom(e):
+                    raise
+                row["error"] = "out of memory: " + str(e).splitlines()[0][:300]
+            finally:
+                step = state = None
+                jax.clear_caches()
+            rows.append(row)
+            print(f"train {preset} r={rank} {mode}: {json.dumps({k: v for k, v in row.items() if k != 'config'})}",
+                  file=sys.stderr)
+    return {"rows": rows}
+
+
+def worker_sim(args, sz) -> dict:
+    import jax
+    from mujoco import mjx
+
+    from experiments.bench_sim import bench_mjx
+    from sim_mjx import render as render_lib
+    from sim_mjx import scene
+    from sim_mjx.env import make_env
+
+    b = sz["sim_batch"]
+    rows = bench_mjx(args.task, [b], sz["sim_seconds"], 64)
+    # Floors: one physics step (mjx.step over the batch) and one render, costed by XLA.
+    env = make_env(args.task)
+    data = jax.jit(env.reset, static_argnums=1)(jax.random.key(0), b).data
+    physics = compiled_cost(jax.jit(jax.vmap(lambda d: mjx.step(env.model, d))), data)
+    spec = render_lib.make_spec(env.mj_model, scene.CAMERA_NAME, 64, 64)
+    cam = lambda x: x[:, spec.camera]  # noqa: E731
+    draw = jax.jit(lambda gp, gm, cp, cm: render_lib.render(spec, gp, gm, cp, cm))
+    frames = compiled_cost(draw, data.geom_xpos, data.geom_xmat, cam(data.cam_xpos), cam(data.cam_xmat))
+    return {"mjx": rows, "batch": b, "substeps": rows[0]["substeps"], "physics_step_cost": physics,
+            "render_cost": frames}
+
+
+def _random_policy(preset: str, stats):
+    from rmjax.models import policy as policy_lib
+
+    return policy_lib.BasePolicySampler.from_model(policy_lib.build(policy_lib.preset(preset), 0), stats)
+
+
+def worker_prefs(args, sz) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from data_pipeline.preferences import make_clusterer
+    from experiments.bench_prefs import device_throughput
+    from rmjax.actions import BRIDGE_V2_STATS
+    from rmjax.instructions import encode_instructions
+    from rmjax.samplers import GaussianSampler
+
+    base = _random_policy(sz["policy"], BRIDGE_V2_STATS)
+    n, k, batch = sz["prefs_n"], sz["prefs_k"], sz["prefs_batch"]
+    size = base.image_size[0]
+    out = {"policy": sz["policy"], "n": n, "k": k, "batch": batch, "rows": []}
+    for name, sampler in (("policy", base), ("gaussian", GaussianSampler(base, num_base=4))):
+        row = {"sampler": name}
+        try:
+            row.update(device_throughput(sampler, n, k, batch, size, sz["prefs_iters"]))
+            # The same step as device_throughput's, compiled once more for its cost (that function
+            # does not hand its jitted step out).
+            cluster = make_clusterer(BRIDGE_V2_STATS, k)
+            rng = np.random.default_rng(0)
+            obs = {"state": jnp.zeros((batch, 7), jnp.float32),
+                   "image": jnp.asarray(rng.integers(0, 255, (batch, size, size, 3)), jnp.uint8)}
+            instr = jnp.asarray(encode_instructions(["put carrot on plate"] * batch))
+            a_star = jnp.zeros((batch, 7), jnp.float32)
+
+            def step(key, obs, instr, a_star):
+                s_key, c_key = jax.random.split(key)
+                return cluster(c_key, sampler.sample(s_key, obs, instr, n, 1.0).astype(jnp.float32), a_star)
+
+            row["cost"] = compiled_cost(jax.jit(step), jax.random.key(0), obs, instr, a_star)
+        except Exception as e:  # noqa: BLE001
+            if not is_oom(e):
+                raise
+            row["error"] = "out of memory: " + str(e).splitlines()[0][:300]
+        out["rows"].append(row)
+        print(f"prefs {name}: {row}", file=sys.stderr)
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class _Tuple:
+    """What `scaling_law.run_sweep` reads of a StepTuple."""
+
+    image: bytes
+    state: object
+    action: object
+    instruction: str
+
+
+def worker_scaling(args, sz) -> dict:
+    import io
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from PIL import Image
+
+    from experiments.scaling_law import SAMPLERS, SweepConfig, error_fn, run_sweep
+    from rmjax.actions import BRIDGE_V2_STATS
+    from rmjax.instructions import DEFAULT_MAX_LEN, encode_instructions
+    from rmjax.samplers import GaussianSampler, RandomSampler
+
+    stats = BRIDGE_V2_STATS
+    base = _random_policy(sz["policy"], stats)
+    size = base.image_size
+    rng = np.random.default_rng(0)
+
+    def png(i):
+        buf = io.BytesIO()
+        Image.fromarray(rng.integers(0, 255, (*size, 3), dtype=np.uint8)).save(buf, format="PNG")
+        return buf.getvalue()
+
+    # Synthetic tuples in memory: the sweep's cost does not depend on the pixel values, and
+    # reading RLDS would need TensorFlow, which the GPU machine does not have.
+    tuples = [_Tuple(png(i), rng.normal(size=7).astype(np.float32),
+                     rng.uniform(stats.q01, stats.q99).astype(np.float32), "put the carrot on the plate")
+              for i in range(sz["tuples"])]
+    samplers = {"random": RandomSampler(stats), "policy": base, "gaussian": GaussianSampler(base, num_base=4)}
+    cfg = SweepConfig(data_dir="(synthetic, in memory)", policies=(f"random-weights-{sz['policy']}",),
+                      samplers=SAMPLERS, tuples=sz["tuples"], max_samples=sz["samples"], chunk=sz["chunk"],
+                      batch=sz["sweep_batch"], bootstrap=sz["bootstrap"])
+    t0 = time.perf_counter()
+    results = run_sweep(cfg, tuples, stats, lambda name, policy: samplers[name],
+                        lambda s: getattr(getattr(s, "base", s), "image_size", None), progress=False)
+    wall = time.perf_counter() - t0
+    # Floor: XLA's cost of each sampler's draw call, times the calls the sweep makes.
+    b, chunk = cfg.batch, min(cfg.chunk, cfg.max_samples)
+    calls = math.ceil(cfg.tuples / b) * math.ceil(cfg.max_samples / chunk)
+    obs = {"state": jnp.zeros((b, 7), jnp.float32), "image": jnp.zeros((b, *size, 3), jnp.uint8)}
+    instr = jnp.asarray(encode_instructions(["put the carrot on the plate"] * b, DEFAULT_MAX_LEN))
+    a_star = jnp.zeros((b, 7), jnp.float32)
+    costs = {}
+    for name, sampler in samplers.items():
+        o = obs if name != "random" else {"state": obs["state"]}
+        c = compiled_cost(error_fn(sampler, stats, chunk, cfg.temperature), jax.random.key(0), o, instr, a_star)
+        costs[name] = {**c, "calls": calls}
+    return {"tuples": cfg.tuples, "max_samples": cfg.max_samples, "samplers": list(SAMPLERS), "wall_s": wall,
+            "policy": sz["policy"], "costs": costs,
+            "curves": {k: {"b": v["fit"]["b"], "reduction_at_max": v["reduction_at_max"]} for k, v in results.items()}}
+
+
+WORKERS = {"train": worker_train, "train_lora": worker_train, "sim": worker_sim, "prefs": worker_prefs,
+           "scaling": worker_scaling}
+
+
+def run_worker(args) -> int:
+    from rmjax import compile_cache
+
+    compile_cache.enable()
+    sz = sizes(args.quick)
+    result = WORKERS[args.worker](args, sz)
+    result["device"] = probe_device_inline()
+    with open(os.path.join(args.out, "raw", f"{args.worker}.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# The orchestrating process: never touches the accelerator itself
+
+
+def probe_device_inline() -> dict:
+    import jax
+
+    d = jax.devices()[0]
+    return {"platform": d.platform, "device_kind": d.device_kind, "count": len(jax.devices()), "jax": jax.__version__}
+
+
+def probe_device() -> dict:
+    """What jax.devices() finds, asked in a subprocess, so that this process holds no GPU memory."""
+    code = "import json, jax; d = jax.devices()[0]; print(json.dumps({'platform': d.platform, " \
+           "'device_kind': d.device_kind, 'count': len(jax.devices()), 'jax': jax.__version__}))"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    if proc.returncode:
+        raise RuntimeError("cannot query jax.devices(): " + proc.stderr[-500:])
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def jobs(path: str, args, sz: dict, raw: str) -> list[tuple[str, list[str]]]:
+    """(name, command) of the subprocesses of one path; each writes raw/NAME.json."""
+    py = sys.executable
+    lengths = [] if args.byte_prompt else ["--llama-lengths"]
+    me = [py, os.path.abspath(__file__), "--out", args.out, "--task", args.task] + (["--quick"] if args.quick else []) \
+        + (["--byte-prompt"] if args.byte_prompt else [])
+    if path == "score":
+        return [("score", [py, os.path.join(HERE, "bench_latency.py"), "--verifier-preset", sz["verifier"],
+                           "--policy-preset", sz["policy"], "--parts", "verifier", "--batches", sz["score_batches"],
+                           "--repeats", str(sz["repeats"]), "--out", os.path.join(raw, "score.json"), *lengths]
+                 + ([] if args.fp32_check else ["--no-fp32-check"])),
+                ("peer_forward", [py, os.path.join(HERE, "bench_peers.py"), "forward", "--preset", sz["verifier"],
+                                  "--candidates", sz["score_batches"], "--repeats", str(max(2, sz["repeats"] // 2)),
+                                  "--out", os.path.join(raw, "peer_forward.json"), *lengths])]
+    if path in ("train", "train_lora"):
+        out = [(path, me + ["--worker", path])]
+        for spec in [sz[path]]:
+            name = f"peer_train_{spec['preset']}_r{spec['lora_rank']}"
+            out.append((name, [py, os.path.join(HERE, "bench_peers.py"), "train", "--preset", spec["preset"],
+                               "--groups", str(sz["groups"]), "--k", str(sz["k"]), "--steps", str(sz["steps"]),
+                               "--lora-rank", str(spec["lora_rank"]), "--out", os.path.join(raw, f"{name}.json"),
+                               *lengths] + (["--grad-ckpt"] if spec["preset"] in ("1b", "llava-7b") else [])))
+        return out
+    if path == "sim":
+        return [("sim", me + ["--worker", "sim"]),
+                ("peer_sim", [py, os.path.join(HERE, "bench_peers.py"), "sim", "--task", args.task, "--envs",
+                              str(sz["cpu_envs"]), "--seconds", str(sz["sim_seconds"]),
+                              "--out", os.path.join(raw, "peer_sim.json")])]
+    return [(path, me + ["--worker", path])]
+
+
+def run_job(name: str, cmd: list[str], out: str, timeout: float | None) -> dict:
+    """Run one benchmark; returns {"rc", "seconds", "error"?, "result"?} (the result read back from raw/NAME.json)."""
+    log = os.path.join(out, "logs", f"{name}.log")
+    t0 = time.perf_counter()
+    status = {"command": " ".join(cmd)}
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    try:
+        with open(log, "w") as f:
+            proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=env, timeout=timeout)
+        status["rc"] = proc.returncode
+    except subprocess.TimeoutExpired:
+        status["rc"] = None
+        status["error"] = f"timed out after {timeout:.0f} s"
+    status["seconds"] = round(time.perf_counter() - t0, 1)
+    path = os.path.join(out, "raw", f"{name}.json")
+    if os.path.exists(path) and os.path.getmtime(path) >= time.time() - status["seconds"] - 1:
+        with open(path) as f:
+            status["result"] = json.load(f)
+    if status.get("rc") not in (0, None) or "result" not in status:
+        with open(log) as f:
+            tail = f.read()[-1500:]
+        last = tail.strip().splitlines()[-1][:400] if tail.strip() else "(no output)"
+        status.setdefault("error", f"exit code {status.get('rc')}{'' if 'result' in status else ', no result'}: {last}")
+        status["log_tail"] = tail
+    print(f"[suite] {name}: rc {status.get('rc')} in {status['seconds']} s"
+          + (f" -- {status['error']}" if "error" in status else ""), file=sys.stderr)
+    return status
+
+
+# ---------------------------------------------------------------------------------------------
+# Rows of the table
+
+
+def _si(x: float, unit: str) -> str:
+    """1.2e12 -> '1.20 T' + unit, down to plain units."""
+    for scale, prefix in ((1e15, "P"), (1e12, "T"), (1e9, "G"), (1e6, "M"), (1e3, "k")):
+        if abs(x) >= scale:
+            return f"{x / scale:.2f} {prefix}{unit}"
+    return f"{x:.0f} {unit}"
+
+
+def _rate(x: float) -> str:
+    return f"{x:,.0f}" if x >= 100 else f"{x:,.1f}"
+
+
+def _seconds(s: float) -> str:
+    return f"{s:,.1f} s" if s >= 1 else f"{1e3 * s:,.2f} ms" if s >= 1e-3 else f"{1e6 * s:,.1f} us"
+
+
+def _ratio(measured_s, floor) -> float | None:
+    return None if floor is None or not floor else measured_s / floor
+
+
+def _row(path, metric, measured, measured_s, floor, unit_fmt, target, peer=None, peer_s=None, note=""):
+    """One table row; times in seconds for the ratios, display strings made by `unit_fmt(seconds)`."""
+    return {"path": path, "metric": metric, "measured": measured, "measured_s": measured_s, "floor_s": floor,
+            "floor": unit_fmt(floor) if floor else "n/a", "ratio": _ratio(measured_s, floor), "target": target,
+            "peer": peer, "peer_s": peer_s,
+            "rmjax_over_peer": (peer_s / measured_s) if (peer_s and measured_s) else None, "note": note}
+
+
+def rows_score(jobs_out, peak) -> list[dict]:
+    from rmjax.models.verifier import verifier_preset
+
+    res = jobs_out["score"].get("result")
+    if not res:
+        raise RuntimeError(jobs_out["score"].get("error", "no result"))
+    v = res["verifier"]
+    cfg = verifier_preset(v["preset"], lora=None, dtype=v["dtype"], param_dtype=v["dtype"])
+    prefix, suffix = v["prefix_tokens"], 7 + v["suffix_text_tokens"]
+    peer = {r["candidates"]: r for r in (jobs_out["peer_forward"].get("result") or {}).get("rows", [])}
+    by = {r["batch"]: r for r in res["rows"] if r["part"] == "verifier"}
+    out = []
+    for b, metric, target in ((16, "verifier scoring, 16 candidates: latency", TARGETS["score16"]),
+                              (128, "verifier scoring, batch 128: actions/s", TARGETS["score128"])):
+        r, pr = by.get(b), peer.get(b)
+        w = verifier_work(cfg, prefix, suffix, groups=1, k=b, formulation="shared", train=False, params=v["params"])
+        fl = floor_s(w["flops"], w["bytes"], peak, "bf16" if cfg.dtype == "bfloat16" else "tf32")
+        ms = r["median_ms"] / 1e3 if r and "error" not in r else None
+        ps = pr["median_ms"] / 1e3 if pr and "error" not in pr else None
+        fmt = _seconds if b == 16 else (lambda s, b=b: f"{b / s:,.0f}/s")  # noqa: E731
+        out.append(_row("score", f"{metric} ({v['preset']}, {v['dtype']}, prefix {prefix} + suffix {suffix} tokens)",
+                        (fmt(ms) if ms else (r or {}).get("error", "missing")), ms, fl, fmt, target,
+                        peer=(fmt(ps) if ps else (pr or {}).get("error", "missing")), peer_s=ps,
+                        note=f"{_si(w['flops'], 'FLOP')}, {_si(w['bytes'], 'B')} counted; check "
+                             f"{'passed' if res.get('check', {}).get('passed') else 'FAILED'}"))
+    return out
+
+
+def rows_train(jobs_out, peak) -> list[dict]:
+    from rmjax.models.verifier import VerifierConfig
+
+    path = "train" if "train" in jobs_out else "train_lora"
+    job = jobs_out[path]
+    res = job.get("result")
+    if not res:
+        raise RuntimeError(job.get("error", "no result"))
+    out = []
+    for r in res["rows"]:
+        cfg = VerifierConfig.from_dict(r["config"])
+        form = "shared" if r["mode"] == "grouped" else "per-pair"
+        w = verifier_work(cfg, r["prefix_tokens"], r["suffix_tokens"], groups=r["groups"], k=r["k"], formulation=form,
+                          train=True, trainable=r["trainable"], params=r["params"])
+        fl = floor_s(w["flops"], w["bytes"], peak, "bf16" if cfg.dtype == "bfloat16" else "tf32")
+        comps = r["groups"] * r["k"] * (r["k"] - 1) // 2 if r["mode"] == "grouped" else r["groups"] * r["k"] // 2
+        fmt = lambda s, c=comps: f"{_rate(c / s)} comparisons/s"  # noqa: E731
+        name = f"{r['preset']}" + (f" + LoRA r={r['lora_rank']}" if r["lora_rank"] else " full FT")
+        peer_job = jobs_out.get(f"peer_train_{r['preset']}_r{r['lora_rank']}", {}).get("result") or {}
+        # The peer is per-pair: it does the comparisons of the per-pair batch (G*K/2 per step);
+        # compared per comparison, so its time is scaled to this row's comparisons.
+        peer_cps = peer_job.get("comparisons_per_s")
+        peer_s = comps / peer_cps if peer_cps else None
+        step = r.get("step_s")
+        mfu = w["flops"] / step / peak["bf16"] if (step and peak) else None
+        grouped = next((x for x in res["rows"] if x["preset"] == r["preset"] and x["lora_rank"] == r["lora_rank"]
+                        and x["mode"] == "grouped"), None)
+        note = (f"{_si(w['flops'], 'FLOP')}, {_si(w['bytes'], 'B')} per step counted "
+                f"(XLA: {_si(r.get('xla_flops', 0), 'FLOP')}); ")
+        note += f"MFU {100 * mfu:.1f}%" if mfu is not None else "MFU n/a"
+        if r["mode"] == "per-pair" and grouped and grouped.get("comparisons_per_s") and r.get("comparisons_per_s"):
+            note += f"; grouped / per-pair = {grouped['comparisons_per_s'] / r['comparisons_per_s']:.1f}x"
+        out.append(_row(path, f"train step {name}, {r['mode']}, G={r['groups']} K={r['k']}"
+                        + (", remat" if cfg.remat else ""),
+                        fmt(step) if step else r.get("error", "missing"), step, fl, fmt,
+                        TARGETS["train_mfu"] + ("; " + TARGETS["train_ratio"] if r["mode"] == "per-pair" else ""),
+                        peer=(f"{_rate(peer_cps)} comparisons/s (per-pair)" if peer_cps
+                              else peer_job.get("error", "missing")), peer_s=peer_s, note=note))
+    return out
+
+
+def _cost_floor(cost: dict, peak, unit: str, calls: int = 1):
+    return floor_s(cost["flops"] * calls, (cost["arg_bytes"] + cost["out_bytes"]) * calls, peak, unit)
+
+
+def rows_sim(jobs_out, peak) -> list[dict]:
+    res = jobs_out["sim"].get("result")
+    if not res:
+        raise RuntimeError(jobs_out["sim"].get("error", "no result"))
+    r, b, sub = res["mjx"][0], res["batch"], res["substeps"]
+    peer = jobs_out["peer_sim"].get("result") or {}
+    fmt_p = lambda s: f"{b / s:,.0f} physics steps/s"  # noqa: E731  (s = seconds per physics step of the batch)
+    fmt_f = lambda s: f"{b / s:,.0f} frames/s"  # noqa: E731
+    phys_s = b / r["physics_steps_per_s"]
+    peer_s = b / peer["physics_steps_per_s"] if peer.get("physics_steps_per_s") else None
+    c = res["physics_step_cost"]
+    return [_row("sim", f"MJX physics, {b} envs ({sub} substeps per control step)", fmt_p(phys_s), phys_s,
+                 _cost_floor(c, peak, "fp32"), fmt_p, TARGETS["physics"],
+                 peer=(f"{peer['physics_steps_per_s']:,.0f} physics steps/s (CPU MuJoCo, {peer['envs']} envs, 1 core)"
+                       if peer_s else peer.get("error", "missing")), peer_s=peer_s,
+                 note=f"XLA: {_si(c['flops'], 'FLOP')}, {_si(c['arg_bytes'] + c['out_bytes'], 'B')} in+out "
+                      f"per physics step of the batch"),
+            _row("sim", f"64x64 frames, {b} envs (JAX ray-caster)", fmt_f(b / r["frames_per_s"]), b / r["frames_per_s"],
+                 _cost_floor(res["render_cost"], peak, "fp32"), fmt_f, TARGETS["frames"], peer="not timed",
+                 note=f"XLA: {_si(res['render_cost']['flops'], 'FLOP')} per batch")]
+
+
+def rows_scaling(jobs_out, peak) -> list[dict]:
+    res = jobs_out["scaling"].get("result")
+    if not res:
+        raise RuntimeError(jobs_out["scaling"].get("error", "no result"))
+    fl = None
+    if peak is not None:
+        fl = sum(_cost_floor(c, peak, "tf32", c["calls"]) for c in res["costs"].values())
+    fmt = _seconds
+    return [_row("scaling", f"scaling sweep, {res['tuples']} tuples x {res['max_samples']} samples x "
+                 f"{len(res['samplers'])} samplers (policy {res['policy']}, random weights), wall",
+                 fmt(res["wall_s"]), res["wall_s"], fl, fmt, TARGETS["scaling"], peer="none",
+                 note="wall includes compiles, PNG decoding and bootstrap on the host")]
+
+
+def rows_prefs(jobs_out, peak) -> list[dict]:
+    res = jobs_out["prefs"].get("result")
+    if not res:
+        raise RuntimeError(jobs_out["prefs"].get("error", "no result"))
+    out = []
+    for r in res["rows"]:
+        if "error" in r:
+            out.append(_row("prefs", f"preference generation ({r['sampler']})", r["error"], None, None, str,
+                            TARGETS["prefs"]))
+            continue
+        # Per batch of groups: measured seconds and the floor; shown as comparisons/s and hours for 20M.
+        per_batch = res["batch"] / r["groups_per_s"]
+        comps = r["comparisons_per_group"] * res["batch"]
+        fmt = lambda s, c=comps: f"{c / s:,.0f} comparisons/s = {20e6 / (c / s) / 3600:.2f} h for 20M"  # noqa: E731
+        out.append(_row("prefs", f"preference generation, {r['sampler']} sampler (policy {res['policy']}), "
+                        f"N={res['n']} K={res['k']}, batch {res['batch']}", fmt(per_batch), per_batch,
+                        _cost_floor(r["cost"], peak, "tf32"), fmt, TARGETS["prefs"], peer="none",
+                        note=f"device part (inputs on device); XLA: {_si(r['cost']['flops'], 'FLOP')} per batch"))
+    return out
+
+
+ROWS = {"score": rows_score, "train": rows_train, "train_lora": rows_train, "sim": rows_sim, "scaling": rows_scaling,
+        "prefs": rows_prefs}
+
+
+def markdown(bench: dict) -> str:
+    dev = bench["device"]
+    lines = [f"# Benchmark suite ({'quick, tiny presets' if bench['quick'] else 'paper-scale shapes'})", "",
+             f"Device: {dev.get('platform')} {dev.get('device_kind')} (x{dev.get('count')}), JAX {dev.get('jax')}; "
+             f"host {bench['host']}; {bench['date']}. Peak used: "
+             + (bench["peak"]["name"] if bench.get("peak") else "none (CPU): floors n/a") + ".", "",
+             "| path | what | measured | floor | measured/floor | target | peer (same run) | rmjax vs peer |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for path in PATHS:
+        p = bench["paths"].get(path)
+        if p is None:
+            continue
+        if "error" in p:
+            lines.append(f"| {path} | **failed** | {p['error'][:200]} | | | | | |")
+            continue
+        for r in p["rows"]:
+            ratio = f"{r['ratio']:.1f}x" if r.get("ratio") else "n/a"
+            x = r.get("rmjax_over_peer")
+            vs = "" if not x else f"{x:.1f}x faster" if x >= 1 else f"{1 / x:.1f}x slower"
+            lines.append(f"| {path} | {r['metric']} | {r['measured']} | {r['floor']} | {ratio} | {r['target']} | "
+                         f"{r['peer'] or ''} | {vs} |")
+    lines += ["", "Notes:"]
+    for path in PATHS:
+        p = bench["paths"].get(path)
+        for r in (p or {}).get("rows", []):
+            if r.get("note"):
+                lines.append(f"- {path}, {r['metric']}: {r['note']}")
+        for name, j in (p or {}).get("jobs", {}).items():
+            if "error" in j:
+                lines.append(f"- {path}: job `{name}` failed: {j['error'][:300]}")
+    lines += ["", "floor = max(FLOPs / peak, bytes / HBM bandwidth) (see experiments/bench_suite.py); "
+              "measured/floor >= 1. 'rmjax vs peer' = peer time / rmjax time for the same work."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="tiny presets and small sizes (a CPU smoke run)")
+    p.add_argument("--only", default=",".join(PATHS), help=f"comma-separated subset of {','.join(PATHS)}")
+    p.add_argument("--out", default="bench_suite_out", help="output folder (bench.json, bench.md, raw/, logs/)")
+    p.add_argument("--timeout", type=float, default=None, help="seconds allowed to each benchmark subprocess")
+    p.add_argument("--budget", type=float, default=None,
+                   help="seconds for the whole call: each subprocess gets at most what is left (minus 15 s to "
+                        "write the table), later ones are recorded as skipped")
+    p.add_argument("--task", default="put_carrot_on_plate", help="sim scene")
+    p.add_argument("--byte-prompt", action="store_true", help="time the byte tokenizer's prompt lengths")
+    p.add_argument("--no-fp32-check", dest="fp32_check", action="store_false",
+                   help="skip bench_latency's strict fp32 scoring check (saves a 7B fp32 build and compile)")
+    p.add_argument("--peak", choices=sorted(PEAKS), default=None,
+                   help="use this device's peaks for the floors (default: from jax.devices(); a CPU has none)")
+    p.add_argument("--rebuild", action="store_true",
+                   help="run nothing: recompute rows and the table from the results stored in OUT/bench.json")
+    p.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    args.out = os.path.abspath(args.out)
+    if args.worker:
+        return run_worker(args)
+    only = [x.strip() for x in args.only.split(",") if x.strip()]
+    bad = [x for x in only if x not in PATHS]
+    if bad:
+        p.error(f"unknown paths {bad}; choose from {','.join(PATHS)}")
+    raw = os.path.join(args.out, "raw")
+    for d in (raw, os.path.join(args.out, "logs")):
+        os.makedirs(d, exist_ok=True)
+    bench_path = os.path.join(args.out, "bench.json")
+    bench = {"paths": {}}
+    if os.path.exists(bench_path):  # a rerun with --only keeps the other paths
+        with open(bench_path) as f:
+            bench = json.load(f)
+
+    def save():
+        with open(bench_path, "w") as f:
+            json.dump(bench, f, indent=2)
+        with open(os.path.join(args.out, "bench.md"), "w") as f:
+            f.write(markdown(bench))
+
+    if args.rebuild:
+        peak = PEAKS[args.peak] if args.peak else device_peak(bench.get("device", {}))
+        bench["peak"] = peak
+        for path, entry in bench["paths"].items():
+            try:
+                entry["rows"] = ROWS[path](entry["jobs"], peak)
+                entry.pop("error", None)
+            except Exception as e:  # noqa: BLE001
+                entry["error"] = f"{type(e).__name__}: {e}"
+        save()
+        print(markdown(bench))
+        return 0
+    try:
+        device = probe_device()
+    except Exception as e:  # noqa: BLE001
+        device = {"platform": "unknown", "device_kind": str(e)[:200]}
+    peak = PEAKS[args.peak] if args.peak else device_peak(device)
+    sz = sizes(args.quick)
+    if bench.get("quick", args.quick) != args.quick or bench.get("device", device) != device:
+        bench["paths"] = {}  # never one table of two sizes or two machines
+    bench.update(device=device, peak=peak, quick=args.quick, sizes=sz, args=vars(args),
+                 host=f"{platform.machine()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}",
+                 date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
+
+    deadline = time.perf_counter() + args.budget if args.budget else None
+    for path in only:
+        entry = {"jobs": {}}
+        t0 = time.perf_counter()
+        try:
+            for name, cmd in jobs(path, args, sz, raw):
+                timeout = args.timeout
+                if deadline is not None:
+                    left = deadline - time.perf_counter() - 15
+                    timeout = left if timeout is None else min(timeout, left)
+                    if timeout <= 0:
+                        entry["jobs"][name] = {"command": " ".join(cmd), "error": "skipped: --budget spent"}
+                        continue
+                entry["jobs"][name] = run_job(name, cmd, args.out, timeout)
+            entry["rows"] = ROWS[path]({n: j for n, j in entry["jobs"].items()}, peak)
+        except Exception as e:  # noqa: BLE001 -- recorded, and the next path runs
+            entry["error"] = f"{type(e).__name__}: {e}"
+            entry["traceback"] = traceback.format_exc()[-2000:]
+            print(f"[suite] {path} failed: {entry['error']}", file=sys.stderr)
+        entry["seconds"] = round(time.perf_counter() - t0, 1)
+        bench["paths"][path] = entry
+        save()
+    print(markdown(bench))
+    print(f"wrote {bench_path} and bench.md", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
