@@ -28,7 +28,7 @@ def test_pairs_respect_validity_ties_and_thresholds():
     assert len(labels) == 2  # (0,1), (0,2); (1,2) is a tie and slot 3 is invalid
     np.testing.assert_allclose(np.sort(deltas), [0.2, 0.2])
     report = pairwise_report(np.array([[1.0, 0.0, 0.5, 0.0]]), nrmse, valid, 0.25)
-    assert report["all"]["pairs"] == 2 and report["delta_gt_0.25"]["pairs"] == 0
+    assert report["all"]["pairs"] == 2 and report["clear"]["pairs"] == 0
 
 
 def test_classification_by_hand():

@@ -1,0 +1,297 @@
+"""The offline verifier report: metric cases by hand, selection-ablation invariants, the command end to end."""
+
+import io
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from data_pipeline import shards
+from experiments import cli
+from experiments.verifier_metrics import (bootstrap_mean, classification, ordered_pairs, pairwise_report,
+                                         selection_errors)
+from rmjax import actions
+from rmjax.actions import ActionStats
+
+# ---------------------------------------------------------------------------------------------
+# Fixtures: a preference folder written directly (no TensorFlow), an untrained tiny policy, a
+# 2-step tiny verifier. Shared with test_data_scaling.
+
+STATS = ActionStats.from_actions(np.random.default_rng(0).normal(0, 0.02, size=(500, 7)).clip(-0.05, 0.05)
+                                 * [1, 1, 1, 1, 1, 1, 0] + [0, 0, 0, 0, 0, 0, 1])
+VERIFIER_SETS = ["steps=2", "groups_per_batch=8", "log_every=1", "checkpoint_every=2", "async_checkpoints=false",
+                 "model.decoder.num_layers=1"]
+
+
+def _jpeg(rng, size=16) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(rng.integers(0, 255, (size, size, 3), dtype=np.uint8)).save(buf, format="JPEG")
+    return buf.getvalue()
+
+
+def make_prefs(out: str, groups: int = 12, k: int = 4, seed: int = 0, stats: ActionStats = STATS) -> str:
+    """A preference folder of `groups` random groups of K actions, labelled with their true NRMSE."""
+    rng = np.random.default_rng(seed)
+    os.makedirs(out, exist_ok=True)
+    records, comparisons = [], 0
+    for i in range(groups):
+        a_star = rng.normal(0, 0.01, 7).astype(np.float32)
+        a_star[-1] = float(rng.random() < 0.5)
+        acts = (a_star + rng.normal(0, 0.02, (k, 7))).astype(np.float32)
+        acts[:, -1] = rng.random(k) < 0.5
+        err = np.asarray(actions.nrmse(acts, a_star[None], stats), np.float32)
+        comparisons += k * (k - 1) // 2
+        records.append(shards.encode_group({
+            "actions": acts, "nrmse": err, "valid": np.ones(k, bool), "a_star": a_star,
+            "state": rng.normal(size=7).astype(np.float32), "image": _jpeg(rng),
+            "instruction": ["put carrot on plate", "put spoon on towel"][i % 2], "episode": i, "step": 0}))
+    name = shards.shard_name(0, 1, 0)
+    count, digest = shards.write_shard(os.path.join(out, name), records)
+    with open(os.path.join(out, shards.STATS_FILE), "w") as f:
+        f.write(stats.to_json())
+    with open(os.path.join(out, "config.json"), "w") as f:
+        json.dump({"k": k, "n": k, "sampler": "random", "policy": "random", "num_processes": 1}, f)
+    shards.save_manifest(shards.manifest_path(out, 0, 1), {
+        "process_index": 0, "num_processes": 1, "complete": True,
+        "shards": [{"file": name, "index": 0, "sha256": digest, "groups": count, "comparisons": comparisons,
+                    "ties": 0, "valid_actions": groups * k, "nrmse_sum": 0.0, "nrmse_min": 0.0, "nrmse_max": 1.0}]})
+    return out
+
+
+def make_policy(run: str, stats: ActionStats = STATS) -> str:
+    """An untrained, very small base policy saved as a policy run (what load_policy reads)."""
+    from flax import nnx
+
+    from rmjax.checkpoint import Checkpointer
+    from rmjax.models.policy import PolicyConfig, build
+    from rmjax.policy_train import checkpoint_meta
+
+    cfg = PolicyConfig(image_size=16, patch_size=8, width=32, encoder_depth=0, decoder_depth=1, num_heads=2,
+                       mlp_ratio=2, max_instruction_len=32)
+    model = build(cfg, seed=0)
+    ckpt = Checkpointer(os.path.join(run, "checkpoints"))
+    ckpt.save(1, {"model": nnx.state(model)}, checkpoint_meta(cfg, stats, {}))
+    ckpt.close()
+    return run
+
+
+def train_verifier(prefs: str, run: str, *extra: str) -> str:
+    argv = ["verifier", "train", "--config", "tiny", "--prefs", prefs, "--run", run, "--no-progress"]
+    for item in VERIFIER_SETS + list(extra):
+        argv += ["--set", item]
+    assert cli.main(argv) == 0
+    return run
+
+
+def relabel(run: str, out: str, **train) -> str:
+    """A copy of a verifier run whose config claims other training settings (alpha, loss): the
+    report reads them from config.json, so the ablation tables can be tested without more training."""
+    shutil.copytree(run, out)
+    path = os.path.join(out, "config.json")
+    with open(path) as f:
+        cfg = json.load(f)
+    cfg["train"].update(train)
+    with open(path, "w") as f:
+        json.dump(cfg, f)
+    return out
+
+
+@pytest.fixture(scope="module")
+def fixture_dirs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("report")
+    prefs = make_prefs(str(root / "prefs"), groups=16, seed=0)
+    heldout = make_prefs(str(root / "heldout"), groups=10, seed=1)
+    ood = make_prefs(str(root / "ood"), groups=6, seed=2)
+    policy = make_policy(str(root / "policy"))
+    verifier = train_verifier(prefs, str(root / "v_a0.1"))
+    return {"root": root, "prefs": prefs, "heldout": heldout, "ood": ood, "policy": policy, "verifier": verifier}
+
+
+# ---------------------------------------------------------------------------------------------
+# Metrics
+
+
+def test_precision_recall_f1_by_hand_on_one_group():
+    # NRMSE gaps are all distinct, so each returned pair says which one it is; the rewards rank
+    # every pair right except (2, 3), whose gap is 0.4.
+    nrmse = np.array([[0.1, 0.2, 0.4, 0.8]])
+    rewards = np.array([[4.0, 3.0, 1.0, 2.0]])
+    labels, scores, deltas = ordered_pairs(rewards, nrmse, np.ones((1, 4), bool), seed=5)
+    assert sorted(np.round(deltas, 6)) == [0.1, 0.2, 0.3, 0.4, 0.6, 0.7]
+    correct = ~np.isclose(deltas, 0.4)
+    tp, fn = int(np.sum(labels & correct)), int(np.sum(labels & ~correct))
+    tn, fp = int(np.sum(~labels & correct)), int(np.sum(~labels & ~correct))
+    m = pairwise_report(rewards, nrmse, np.ones((1, 4), bool), 0.25, seed=5)["all"]
+    assert m["accuracy"] == pytest.approx(5 / 6)
+    precision = tp / (tp + fp) if tp + fp else float("nan")
+    recall = tp / (tp + fn) if tp + fn else float("nan")
+    assert m["precision"] == pytest.approx(precision, nan_ok=True) and m["recall"] == pytest.approx(recall, nan_ok=True)
+    assert tn + tp == 5
+    # Fixed order, by hand: labels T T F F T T, scores + - - + + -  ->  TP 2, FN 2, TN 1, FP 1.
+    fixed = classification(np.array([True, True, False, False, True, True]), np.array([1., -1, -1, 1, 1, -1]))
+    assert (fixed["precision"], fixed["recall"], fixed["accuracy"]) == (2 / 3, 0.5, 0.5)
+    assert fixed["f1"] == pytest.approx(2 * (2 / 3) * 0.5 / (2 / 3 + 0.5))
+
+
+def test_pair_order_randomness_is_symmetric():
+    rng = np.random.default_rng(1)
+    nrmse = rng.uniform(size=(200, 6))
+    rewards = -nrmse + rng.normal(0, 0.2, size=nrmse.shape)  # a noisy verifier, no ties
+    valid = np.ones_like(nrmse, bool)
+    reports = [pairwise_report(rewards, nrmse, valid, 0.1, seed=s) for s in range(4)]
+    # Reordering a pair flips its label and its score's sign together: correctness is unchanged.
+    assert len({r["all"]["accuracy"] for r in reports}) == 1
+    assert len({round(r["all"]["roc_auc"], 2) for r in reports}) == 1
+    for s in range(4):
+        labels, scores, _ = ordered_pairs(rewards, nrmse, valid, seed=s)
+        assert 0.45 < labels.mean() < 0.55  # the two classes come out balanced
+        assert 0.45 < (scores > 0).mean() < 0.55
+    # Precision and recall move together (symmetric classes): neither is systematically favoured.
+    p = np.array([r["all"]["precision"] for r in reports])
+    rc = np.array([r["all"]["recall"] for r in reports])
+    assert np.all(np.abs(p - rc) < 0.03)
+
+
+def _selection_case(seed=0, groups=30, s=16):
+    rng = np.random.default_rng(seed)
+    a_star = rng.normal(0, 0.01, (groups, 7)).astype(np.float32)
+    samples = (a_star[:, None] + rng.normal(0, 0.02, (groups, s, 7))).astype(np.float32)
+    samples[..., -1] = rng.random((groups, s)) < 0.5
+    greedy = samples[:, 0] * 0.5
+    err = np.asarray(actions.nrmse(samples, a_star[:, None], STATS))
+    rewards = {"verifier:good": -err + rng.normal(0, 0.05, (groups, s)),
+               "verifier:noise": rng.normal(size=(groups, s))}
+    ks = np.array([1, 2, 4, 8, 16])
+    return selection_errors(samples, greedy, a_star, STATS, rewards, ks), ks
+
+
+def test_oracle_is_below_every_picking_selector_and_monotone():
+    errors, ks = _selection_case()
+    oracle = errors["oracle"]
+    # The oracle picks the best of the same k samples that the verifier and random choose among.
+    for name in ("verifier:good", "verifier:noise", "random"):
+        assert np.all(oracle <= errors[name] + 1e-9), name
+    assert np.all(np.diff(oracle, axis=1) <= 1e-12)  # more samples never hurt the oracle, per group
+    summary = bootstrap_mean(oracle, reps=200)
+    assert np.all(np.diff(summary["mean"]) <= 0)
+    # Majority vote averages samples and greedy is another action, so neither is bounded by the oracle.
+    # At k = 1 every picking rule has the same single sample.
+    np.testing.assert_allclose(errors["verifier:good"][:, 0], oracle[:, 0])
+    np.testing.assert_allclose(errors["random"][:, 0], oracle[:, 0])
+    assert np.ptp(errors["greedy"], axis=1).max() == 0  # greedy does not depend on k
+    assert errors["verifier:good"][:, -1].mean() < errors["verifier:noise"][:, -1].mean()
+
+
+def test_bootstrap_interval_brackets_the_mean():
+    values = np.random.default_rng(2).normal(1.0, 0.1, size=(400, 3))
+    s = bootstrap_mean(values, reps=500, seed=1)
+    for m, (lo, hi) in zip(s["mean"], s["ci95"]):
+        assert lo < m < hi and hi - lo < 0.05
+
+
+# ---------------------------------------------------------------------------------------------
+# The command
+
+
+def test_report_verifier_end_to_end(fixture_dirs, capsys):
+    d = fixture_dirs
+    alpha1 = relabel(d["verifier"], str(d["root"] / "v_a1.0"), alpha=1.0)
+    regression = relabel(d["verifier"], str(d["root"] / "v_reg"), loss="regression")
+    out = str(d["root"] / "out")
+    rc = cli.main(["report", "verifier", "--prefs", d["heldout"], "--prefs-ood", d["ood"],
+                   "--verifier", d["verifier"], alpha1, regression, "--policy", d["policy"], "--out", out,
+                   "--max-k", "8", "--bootstrap", "50", "--batch", "4", "--no-progress"])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(summary["verifiers"]) == {"v_a0.1", "v_a1.0", "v_reg"}
+    for name in ("report.json", "report.md", "selection.png", "config.json"):
+        assert os.path.getsize(os.path.join(out, name)) > 0
+    with open(os.path.join(out, "report.json")) as f:
+        report = json.load(f)
+    ind, ood = report["splits"]["in_distribution"], report["splits"]["out_of_distribution"]
+    assert ind["groups"] == 10 and ood["groups"] == 6 and ood["k_per_group"] == 4
+    assert ind["pairwise"]["v_a0.1"]["all"]["pairs"] == 10 * 6
+    assert ind["selection"]["k"] == [1, 2, 4, 8]
+    sel = ind["selection"]["selectors"]
+    assert set(sel) == {"verifier:v_a0.1", "verifier:v_a1.0", "verifier:v_reg", "majority", "random", "greedy",
+                        "oracle"}
+    for name in ("verifier:v_a0.1", "random"):
+        assert all(o <= v + 1e-9 for o, v in zip(sel["oracle"]["mean"], sel[name]["mean"]))
+    # Same weights, relabelled: identical numbers; the regression copy ranks by the negated reward.
+    a, b, r = (ind["pairwise"][k]["all"] for k in ("v_a0.1", "v_a1.0", "v_reg"))
+    assert a == b
+    assert r["accuracy"] == pytest.approx(1 - a["accuracy"])
+    assert report["ablations"]["alpha"] == ["v_a0.1", "v_a1.0"]
+    assert report["ablations"]["loss"][0] == "v_a0.1" and "v_reg" in report["ablations"]["loss"]
+    prov = report["provenance"]
+    assert prov["command"].startswith("rmjax report verifier --prefs ") and prov["packages"]["jax"]
+    assert prov["device"]["count"] >= 1
+    md = open(os.path.join(out, "report.md")).read()
+    for text in ("## Margin α ablation", "| 1 | v_a1.0 |", "regression", "## How this report was produced",
+                 "out of distribution", "jax "):
+        assert text in md, text
+
+
+def test_report_help_explains_every_flag(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["report", "verifier", "--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    for flag in ("--prefs", "--prefs-ood", "--verifier", "--policy", "--out", "--max-k", "--temperature",
+                 "--delta-threshold", "--max-groups", "--batch", "--bootstrap", "--seed", "--no-progress"):
+        assert flag in text, flag
+
+
+def _empty_prefs(root):
+    out = make_prefs(str(root / "empty"), groups=2)
+    os.unlink(os.path.join(out, shards.shard_name(0, 1, 0)))
+    shards.save_manifest(shards.manifest_path(out, 0, 1), {"process_index": 0, "num_processes": 1, "complete": True,
+                                                          "shards": []})
+    return out
+
+
+def _resized_verifier(d):
+    """A verifier run whose config now claims a bigger vocabulary than its checkpoint holds."""
+    out = str(d["root"] / "v_vocab")
+    if not os.path.exists(out):
+        shutil.copytree(d["verifier"], out)
+        with open(os.path.join(out, "config.json")) as f:
+            cfg = json.load(f)
+        cfg["model"]["decoder"]["vocab_size"] = 700
+        cfg["loader"]["vocab_size"] = 700
+        with open(os.path.join(out, "config.json"), "w") as f:
+            json.dump(cfg, f)
+    return out
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing_verifier", "does not exist"),
+    ("policy_as_verifier", "no config.json"),
+    ("vocab", "embed_tokens"),
+    ("empty_prefs", "no complete preference shards"),
+    ("missing_policy", "does not exist"),
+])
+def test_bad_input_is_exit_2_naming_what(fixture_dirs, case, message, capsys):
+    d = fixture_dirs
+    prefs, verifier, policy = d["heldout"], d["verifier"], d["policy"]
+    if case == "missing_verifier":
+        verifier = str(d["root"] / "nope")
+    elif case == "policy_as_verifier":
+        verifier = policy
+    elif case == "vocab":
+        verifier = _resized_verifier(d)
+    elif case == "empty_prefs":
+        prefs = _empty_prefs(d["root"]) if not os.path.exists(d["root"] / "empty") else str(d["root"] / "empty")
+    else:
+        policy = str(d["root"] / "no_policy")
+    out = str(d["root"] / f"bad_{case}")
+    rc = cli.main(["report", "verifier", "--prefs", prefs, "--verifier", verifier, "--policy", policy, "--out", out,
+                   "--max-k", "2", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    line = [x for x in err.splitlines() if x.startswith("rmjax: error:")]
+    assert line and message in line[-1], err
+    assert not os.path.exists(os.path.join(out, "report.json"))
