@@ -234,6 +234,42 @@ def evaluate(cfg: EvalConfig, out: str) -> dict:
             lo, hi = m["wilson_95"]
             lines.append(f"| {task} | {name} | {m['successes']}/{m['episodes']} | {m['success_rate']:.3f} | "
                          f"[{lo:.3f}, {hi:.3f}] |")
-    lines += ["", "![success](success.png)"]
+    lines += ["", "![success](success.png)", ""] + verdict_lines(metrics)
     atomic_write_text(os.path.join(out, "report.md"), "\n".join(lines) + "\n")
     return metrics
+
+
+def pooled(metrics: dict) -> dict:
+    """Per selector, successes and episodes summed over tasks, with the Wilson interval of the pool."""
+    names = list(next(iter(metrics.values())))
+    out = {}
+    for name in names:
+        k = sum(per[name]["successes"] for per in metrics.values())
+        n = sum(per[name]["episodes"] for per in metrics.values())
+        out[name] = {"successes": k, "episodes": n, "success_rate": k / n, "wilson_95": wilson(k, n)}
+    return out
+
+
+def verdict(selector: dict, baseline: dict) -> str:
+    """'beats', 'ahead, not significant', 'level' or 'behind', from the pooled rates and 95% intervals."""
+    if selector["wilson_95"][0] > baseline["wilson_95"][1]:
+        return "beats"
+    if selector["success_rate"] > baseline["success_rate"]:
+        return "ahead, not significant"
+    return "level" if selector["success_rate"] == baseline["success_rate"] else "behind"
+
+
+def verdict_lines(metrics: dict) -> list[str]:
+    """The report's plain statement of which selectors beat greedy decoding, pooled over tasks."""
+    pool = pooled(metrics)
+    if "greedy" not in pool:
+        return []
+    g = pool["greedy"]
+    lines = ["## Against greedy decoding, pooled over tasks", "",
+             f"greedy: {g['successes']}/{g['episodes']} ({g['success_rate']:.3f}, 95% [{g['wilson_95'][0]:.3f}, "
+             f"{g['wilson_95'][1]:.3f}]). 'beats' needs the selector's interval entirely above greedy's.", ""]
+    for name, m in pool.items():
+        if name != "greedy":
+            lines.append(f"- {name}: {m['successes']}/{m['episodes']} ({m['success_rate']:.3f}, 95% "
+                         f"[{m['wilson_95'][0]:.3f}, {m['wilson_95'][1]:.3f}]): **{verdict(m, g)}**")
+    return lines

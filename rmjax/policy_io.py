@@ -57,4 +57,4 @@ def make_sampler(kind: str, policy_run: str | None, stats: ActionStats, gaussian
     if kind not in ("policy", "gaussian"):
         raise ConfigError(f"unknown sampler {kind!r}; choose random, policy or gaussian")
     base = load_policy(policy_run)
-    return GaussianSampler(base, num_base=gaussian_base) if kind == "gaussian" else base
+    return GaussianSampler(base, num_base=gaussian_base, stats=stats) if kind == "gaussian" else base

@@ -58,6 +58,12 @@ def majority_gripper(samples: jax.Array) -> jax.Array:
     return jnp.where(2 * closed > samples.shape[-2], 0.0, 1.0).astype(samples.dtype)
 
 
+def clip_to_box(candidates: jax.Array, stats: ActionStats) -> jax.Array:
+    """Dims 0..5 of `[..., 7]` clipped to the dataset's q01..q99 box; the gripper is left alone."""
+    head = jnp.clip(candidates[..., :NUM_NORMALIZED], stats.q01[:NUM_NORMALIZED], stats.q99[:NUM_NORMALIZED])
+    return jnp.concatenate([head, candidates[..., NUM_NORMALIZED:]], axis=-1)
+
+
 def fit_gaussian(samples: jax.Array, diagonal: bool = False, jitter: float = 1e-10):
     """Mean `[B, 6]` and Cholesky factor `[B, 6, 6]` of the translation/rotation dims of `[B, m, 7]`.
 
@@ -89,13 +95,20 @@ def gaussian_candidates(rng: jax.Array, samples: jax.Array, n: int, diagonal: bo
 @dataclasses.dataclass(frozen=True)
 class GaussianSampler:
     """Gaussian perturbation: fit mean and covariance of dims 0..5 on `num_base` samples of `base`,
-    majority-vote the gripper, draw `n`. `temperature` is the base policy's."""
+    majority-vote the gripper, draw `n`. `temperature` is the base policy's.
+
+    With `stats`, draws are clipped to its q01..q99 box, as RoboMonkey's candidates are: a Gaussian has
+    unbounded tails, and on a dim the data barely moves in (a near-zero range) one draw outside the
+    box is many ranges away, which NRMSE, normalized by that range, turns into a huge error.
+    """
 
     base: Sampler
     num_base: int = 4
     diagonal: bool = False
+    stats: ActionStats | None = None
 
     def sample(self, rng, observations, instructions, n, temperature=1.0):
         base_rng, draw_rng = jax.random.split(rng)
         seeds = self.base.sample(base_rng, observations, instructions, self.num_base, temperature)
-        return gaussian_candidates(draw_rng, seeds, n, self.diagonal)
+        drawn = gaussian_candidates(draw_rng, seeds, n, self.diagonal)
+        return drawn if self.stats is None else clip_to_box(drawn, self.stats)

@@ -26,15 +26,9 @@ import jax.numpy as jnp
 from rmjax import actions
 from rmjax.actions import NUM_NORMALIZED, ActionStats
 from rmjax.errors import ConfigError
-from rmjax.samplers import Observations, Sampler, gaussian_candidates, majority_gripper
+from rmjax.samplers import Observations, Sampler, clip_to_box, gaussian_candidates, majority_gripper
 
 ScoreFn = Callable[[Observations, jax.Array, jax.Array], jax.Array]
-
-
-def clip_to_box(candidates: jax.Array, stats: ActionStats) -> jax.Array:
-    """Dims 0..5 of `[..., 7]` clipped to the dataset's q01..q99 box; the gripper is left alone."""
-    head = jnp.clip(candidates[..., :NUM_NORMALIZED], stats.q01[:NUM_NORMALIZED], stats.q99[:NUM_NORMALIZED])
-    return jnp.concatenate([head, candidates[..., NUM_NORMALIZED:]], axis=-1)
 
 
 def argmax_pick(candidates: jax.Array, rewards: jax.Array) -> jax.Array:

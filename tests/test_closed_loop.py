@@ -79,3 +79,17 @@ def test_sim_sweep_config_is_checked_before_any_compile():
         SimSweepConfig(task="put_carrot_on_plate", policy="P", selector="robomonkey")
     with pytest.raises(ConfigError, match="unknown tasks"):
         SimSweepConfig(task="juggle", policy="P")
+
+
+def test_verdict_against_greedy_needs_separated_intervals():
+    from experiments.closed_loop import pooled, verdict, verdict_lines
+
+    m = lambda k, n: {"successes": k, "episodes": n}  # noqa: E731
+    metrics = {"a": {"greedy": m(0, 16), "x": m(3, 16), "y": m(0, 16)},
+               "b": {"greedy": m(1, 16), "x": m(15, 16), "y": m(0, 16)}}
+    pool = pooled(metrics)
+    assert pool["x"]["successes"] == 18 and pool["x"]["episodes"] == 32 and pool["greedy"]["success_rate"] == 1 / 32
+    assert verdict(pool["x"], pool["greedy"]) == "beats" and verdict(pool["y"], pool["greedy"]) == "behind"
+    assert verdict(pooled({"a": {"greedy": m(0, 8), "x": m(1, 8)}})["x"], {"success_rate": 0, "wilson_95": (0, 0.32)}) \
+        == "ahead, not significant"
+    assert any("x: 18/32" in line and "**beats**" in line for line in verdict_lines(metrics))

@@ -81,6 +81,26 @@ def test_gaussian_sampler_votes_the_gripper_over_base_samples():
     assert np.std(np.asarray(out)[..., 0]) > 1e-3
 
 
+def test_gaussian_sampler_with_stats_stays_in_the_box_on_a_near_constant_dim():
+    import dataclasses as dc
+
+    from rmjax.actions import BRIDGE_V2_STATS, nrmse
+
+    # Dim 3 barely moves in the data (range 2e-6): an unclipped draw lands many ranges away.
+    q01, q99 = np.asarray(BRIDGE_V2_STATS.q01).copy(), np.asarray(BRIDGE_V2_STATS.q99).copy()
+    q01[3], q99[3] = -1e-6, 1e-6
+    stats = dc.replace(BRIDGE_V2_STATS, q01=q01, q99=q99)
+    base = np.zeros((4, 7), np.float32)
+    base[:, 3] = [0.02, -0.02, 0.01, -0.01]
+    a_star = jnp.zeros((3, 1, 7))
+    free = GaussianSampler(FixedSampler(base), num_base=4).sample(jax.random.key(0), OBS, None, 64)
+    boxed = GaussianSampler(FixedSampler(base), num_base=4, stats=stats).sample(jax.random.key(0), OBS, None, 64)
+    assert float(nrmse(free, a_star, stats).max()) > 100  # the blow-up the clip prevents
+    out = np.asarray(boxed)
+    assert np.all(out[..., :6] >= q01[:6] - 1e-9) and np.all(out[..., :6] <= q99[:6] + 1e-9)
+    assert float(nrmse(boxed, a_star, stats).max()) <= 1.0 + 1e-6
+
+
 def test_instruction_tokens_round_trip():
     tokens = encode_instructions(["Put carrot on plate ", "stack green block on yellow block"], max_len=16)
     assert tokens.shape == (2, 16) and tokens.dtype == np.int32 and tokens.max() <= 256
