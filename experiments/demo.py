@@ -30,18 +30,21 @@ DEBUG_SET = os.path.normpath(os.path.join(HERE, "..", "..", "shared", "data", "b
 # Every selector of `rmjax eval sim` costs a compile and a closed loop per task on a CPU; the demo keeps
 # the baseline, RoboMonkey and the bound the simulator gives. README.md has the run with all of them.
 SELECTORS = "greedy,robomonkey,sim-oracle"
+# Two of the four tasks (a flat target and a stack): each task is a compile per selector on a CPU, and
+# the demo's 15 minutes do not hold four. README.md has the run on all four.
+EVAL_TASKS = "put_carrot_on_plate,stack_green_block_on_yellow_block"
 
 
 @dataclasses.dataclass(frozen=True)
 class DemoConfig:
     """The demo's scale: small enough for a 2-core CPU; README.md lists the full-scale settings beside."""
 
-    episodes: int = 8  # successful expert demos per task (train); 4 tasks
-    heldout_episodes: int = 2  # per task, another seed: held-out preferences
+    episodes: int = 6  # successful expert demos per task (train); 4 tasks
+    heldout_episodes: int = 2  # per task, from the same rollouts, split "val": held-out preferences
     policy_steps: int = 300
     prefs_n: int = 16  # policy samples per state
     prefs_k: int = 4  # kept after k-means: C(4, 2) = 6 comparisons per state
-    verifier_steps: int = 150
+    verifier_steps: int = 100
     sweep_tuples: int = 64
     sweep_samples: int = 256
     report_max_k: int = 16
@@ -56,19 +59,17 @@ def stages(cfg: DemoConfig, out: str) -> list[tuple[str, list[str], str]]:
     p = lambda *parts: os.path.join(out, *parts)  # noqa: E731
     return [
         ("bridge", ["data", "inspect", DEBUG_SET, "--compact", "--no-progress"], p("bridge", "summary.json")),
-        ("demos", ["sim", "demos", "--task", "all", "--episodes", str(cfg.episodes), "--seed", str(cfg.seed),
-                   "--batch-size", str(cfg.episodes), "--out", p("demos"), "--no-progress"],
+        ("demos", ["sim", "demos", "--task", "all", "--episodes", str(cfg.episodes),
+                   "--val-episodes", str(cfg.heldout_episodes), "--seed", str(cfg.seed),
+                   "--batch-size", str(cfg.episodes + cfg.heldout_episodes), "--out", p("demos"), "--no-progress"],
          p("demos", "bridge_dataset", "1.0.0", "dataset_info.json")),
-        ("heldout_demos", ["sim", "demos", "--task", "all", "--episodes", str(cfg.heldout_episodes),
-                           "--seed", str(cfg.seed + 7), "--batch-size", str(cfg.episodes), "--out", p("heldout_demos"),
-                           "--no-progress"], p("heldout_demos", "bridge_dataset", "1.0.0", "dataset_info.json")),
         ("policy", ["policy", "train", "--data-dir", p("demos"), "--out", p("policy"), "--config", "tiny",
                     "--steps", str(cfg.policy_steps), "--batch-size", "32", "--lr", "1e-3", "--no-progress"],
          p("policy", "loss.png")),
         ("prefs", ["prefs", "generate", "--data-dir", p("demos"), "--policy", p("policy"), "--n", str(cfg.prefs_n),
                    "--k", str(cfg.prefs_k), "--batch-size", "64", "--seed", str(cfg.seed), "--out", p("prefs"),
                    "--no-progress"], p("prefs", "manifest-p00000-of-00001.json")),
-        ("heldout_prefs", ["prefs", "generate", "--data-dir", p("heldout_demos"), "--policy", p("policy"),
+        ("heldout_prefs", ["prefs", "generate", "--data-dir", p("demos"), "--split", "val", "--policy", p("policy"),
                            "--n", str(cfg.prefs_n), "--k", str(cfg.prefs_k), "--batch-size", "64",
                            "--seed", str(cfg.seed + 1), "--out", p("heldout_prefs"), "--no-progress"],
          p("heldout_prefs", "manifest-p00000-of-00001.json")),
@@ -90,7 +91,7 @@ def stages(cfg: DemoConfig, out: str) -> list[tuple[str, list[str], str]]:
                     "--verifier", p("verifier"), "--policy", p("policy"), "--max-k", str(cfg.report_max_k),
                     "--max-groups", str(cfg.report_groups), "--no-progress", "--out", p("report")],
          p("report", "report.md")),
-        ("eval", ["eval", "sim", "--task", "all", "--policy", p("policy"), "--verifier", p("verifier"),
+        ("eval", ["eval", "sim", "--task", EVAL_TASKS, "--policy", p("policy"), "--verifier", p("verifier"),
                   "--selectors", SELECTORS, "--envs", str(cfg.eval_envs), "--k-candidates", str(cfg.eval_candidates),
                   "--seed", str(cfg.seed), "--out", p("eval")], p("eval", "report.md")),
     ]

@@ -11,7 +11,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from experiments.closed_loop import EvalConfig, evaluate
     from sim_mjx.tasks import TASKS
 
-    cfg = EvalConfig(tasks=tuple(sorted(TASKS)) if args.task == "all" else (args.task,),
+    cfg = EvalConfig(tasks=tuple(sorted(TASKS)) if args.task == "all" else
+                     tuple(t.strip() for t in args.task.split(",") if t.strip()),
                      policy=os.path.abspath(args.policy),
                      verifier=os.path.abspath(args.verifier) if args.verifier else None,
                      selectors=tuple(s.strip() for s in args.selectors.split(",") if s.strip()), envs=args.envs,
@@ -34,7 +35,7 @@ def register(groups) -> None:
                      "candidates in a copy of the env for --lookahead steps and acts on the one that got furthest "
                      "(gripper-to-object plus object-to-goal distance, success bonus). Writes OUT/metrics.json (95%% Wilson "
                      "intervals), OUT/report.md, OUT/success.png and OUT/config.json."))
-    sim.add_argument("--task", required=True, help="task name or all")
+    sim.add_argument("--task", required=True, help="task name, comma-separated task names, or all")
     sim.add_argument("--policy", required=True, help="base policy run directory")
     sim.add_argument("--verifier", help="verifier run directory (needed by robomonkey and sample-verify)")
     sim.add_argument("--selectors", default="greedy,robomonkey", help=f"comma-separated, from {', '.join(SELECTORS)}")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 
 def _cmd_demos(args: argparse.Namespace) -> int:
@@ -13,8 +12,9 @@ def _cmd_demos(args: argparse.Namespace) -> int:
 
     tasks = sorted(TASKS) if args.task == "all" else [args.task]
     path = export_demos(tasks, args.episodes, args.out, image_size=args.image_size, seed=args.seed,
-                        batch_size=args.batch_size, progress=not args.no_progress)
-    print(json.dumps({"dataset": path, "tasks": tasks, "episodes": args.episodes * len(tasks)}))
+                        batch_size=args.batch_size, progress=not args.no_progress, val_episodes=args.val_episodes)
+    print(json.dumps({"dataset": path, "tasks": tasks, "episodes": args.episodes * len(tasks),
+                      "val_episodes": args.val_episodes * len(tasks)}))
     return 0
 
 
@@ -34,6 +34,8 @@ def register(groups) -> None:
             "train. Read it with 'rmjax data inspect OUT'."))
     demos.add_argument("--task", required=True, choices=sorted(TASKS) + ["all"], help="task, or all four")
     demos.add_argument("--episodes", type=int, required=True, help="successful episodes per task")
+    demos.add_argument("--val-episodes", type=int, default=0,
+                       help="more successful episodes per task, from the same rollouts, in split 'val' (held out)")
     demos.add_argument("--out", required=True, help="output folder (must not hold a dataset already)")
     demos.add_argument("--image-size", type=int, default=64, help="camera image side in pixels")
     demos.add_argument("--seed", type=int, default=0, help="seed of the initial states and expert noise")

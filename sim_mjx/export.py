@@ -65,18 +65,23 @@ def demo_episodes(task: str, episodes: int, seed: int = 0, image_size: int = 64,
 
 
 def export_demos(tasks: Sequence[str], episodes: int, out: str, image_size: int = 64, seed: int = 0,
-                 batch_size: int = 8, progress: bool = False) -> str:
-    """Write `episodes` demos per task into one dataset `out/bridge_dataset/1.0.0` (split `train`)."""
+                 batch_size: int = 8, progress: bool = False, val_episodes: int = 0) -> str:
+    """Write `episodes` demos per task into one dataset `out/bridge_dataset/1.0.0` (split `train`), and
+    `val_episodes` more per task, from the same rollouts, into split `val`."""
     unknown = [t for t in tasks if t not in tasks_lib.TASKS]
     if unknown:
         raise ConfigError(f"unknown tasks {unknown}; choose from {sorted(tasks_lib.TASKS)} or 'all'")
-    if episodes < 1 or image_size < 8:
-        raise ConfigError(f"need episodes >= 1 and image_size >= 8, got {episodes} and {image_size}")
-
-    def all_episodes():
-        for i, task in enumerate(tasks):
-            # The full batch even when fewer episodes are wanted: one compiled program per batch size, shared
-            # with every other command that steps this env at that size (a compile costs minutes on a CPU).
-            yield from demo_episodes(task, episodes, seed + 1000 * i, image_size, batch_size, progress=progress)
-
-    return write_rlds(out, {"train": all_episodes()}, bridge_features((image_size, image_size)))
+    if episodes < 1 or val_episodes < 0 or image_size < 8:
+        raise ConfigError(f"need episodes >= 1, val episodes >= 0 and image_size >= 8, got {episodes}, "
+                          f"{val_episodes} and {image_size}")
+    splits: dict[str, list] = {"train": [], "val": []}
+    for i, task in enumerate(tasks):
+        # The full batch even when fewer episodes are wanted: one compiled program per batch size, shared
+        # with every other command that steps this env at that size (a compile costs minutes on a CPU).
+        got = list(demo_episodes(task, episodes + val_episodes, seed + 1000 * i, image_size, batch_size,
+                                 progress=progress))
+        splits["train"] += got[:episodes]
+        splits["val"] += got[episodes:]
+    if not val_episodes:
+        del splits["val"]
+    return write_rlds(out, splits, bridge_features((image_size, image_size)))

@@ -11,8 +11,8 @@ from experiments import cli
 
 def test_demos_export_and_read_back(tmp_path, capsys):
     out = tmp_path / "demos"
-    assert cli.main(["sim", "demos", "--task", "put_carrot_on_plate", "--episodes", "2", "--batch-size", "4",
-                     "--out", str(out), "--no-progress"]) == 0
+    assert cli.main(["sim", "demos", "--task", "put_carrot_on_plate", "--episodes", "2", "--val-episodes", "1",
+                     "--batch-size", "4", "--out", str(out), "--no-progress"]) == 0
     capsys.readouterr()
     assert cli.main(["data", "inspect", str(out), "--compact", "--no-progress"]) == 0
     summary = json.loads(capsys.readouterr().out)
@@ -26,3 +26,7 @@ def test_demos_export_and_read_back(tmp_path, capsys):
     first = decode_image(ep.images[0])
     assert first.mean() > 20 and first.std() > 10  # a rendered scene, not a blank frame
     assert set(np.unique(ep.actions[:, 6])) <= {0.0, 1.0}  # Bridge gripper: absolute open/closed
+    capsys.readouterr()
+    assert cli.main(["data", "inspect", str(out), "--split", "val", "--compact", "--no-progress"]) == 0
+    held = json.loads(capsys.readouterr().out)
+    assert held["episodes"] == 1 and held["steps"] == 40  # the third success of the same rollouts
