@@ -53,6 +53,7 @@ class EvalConfig:
     temperature: float = 1.0
     horizon: int | None = None  # None: the env's episode length
     lookahead: int = 1  # sim oracle: control steps each candidate is tried for
+    oracle_grippers: str = "vote"  # sim oracle: "vote" (RoboMonkey's candidates) or "both" (each also flipped)
 
     def __post_init__(self):
         from sim_mjx.tasks import TASKS
@@ -65,6 +66,8 @@ class EvalConfig:
             raise ConfigError(f"unknown selectors {bad}; available: {', '.join(SELECTORS)}")
         if any(s in NEEDS_VERIFIER for s in self.selectors) and not self.verifier:
             raise ConfigError(f"selectors {[s for s in self.selectors if s in NEEDS_VERIFIER]} need --verifier RUN")
+        if self.oracle_grippers not in ("vote", "both"):
+            raise ConfigError(f"--oracle-grippers must be vote or both, got {self.oracle_grippers!r}")
         if self.num_candidates < 1 or self.num_samples < 2 or self.envs < 1 or self.lookahead < 1:
             raise ConfigError(f"need --k-candidates >= 1 (got {self.num_candidates}), --n-samples >= 2 (got "
                               f"{self.num_samples}), --envs >= 1 (got {self.envs}) and --lookahead >= 1 "
@@ -149,7 +152,7 @@ def make_selector(name: str, policy, score_fn, stats, cfg: EvalConfig, env=None)
         from sim_mjx.oracle import SimOracle
 
         propose = select.RoboMonkey(policy, None, stats, cfg.num_samples, cfg.num_candidates, cfg.temperature).candidates
-        return SimOracle(env, propose, cfg.lookahead)
+        return SimOracle(env, propose, cfg.lookahead, both_grippers=cfg.oracle_grippers == "both")
     return select.RandomChoice(policy, cfg.num_candidates, cfg.temperature)
 
 

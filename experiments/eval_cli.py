@@ -17,7 +17,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
                      verifier=os.path.abspath(args.verifier) if args.verifier else None,
                      selectors=tuple(s.strip() for s in args.selectors.split(",") if s.strip()), envs=args.envs,
                      seed=args.seed, num_samples=args.n_samples, num_candidates=args.k_candidates,
-                     temperature=args.temperature, horizon=args.horizon, lookahead=args.lookahead)
+                     temperature=args.temperature, horizon=args.horizon, lookahead=args.lookahead,
+                     oracle_grippers=args.oracle_grippers)
     metrics = evaluate(cfg, args.out)
     print(json.dumps({t: {s: m["success_rate"] for s, m in per.items()} for t, per in metrics.items()}))
     return 0
@@ -47,5 +48,7 @@ def register(groups) -> None:
     sim.add_argument("--horizon", type=int, help="control steps per episode (default: the task's)")
     sim.add_argument("--lookahead", type=int, default=1,
                      help="sim-oracle: control steps each candidate is tried for in a copy of the env")
+    sim.add_argument("--oracle-grippers", default="vote", choices=("vote", "both"),
+                     help="sim-oracle: RoboMonkey's voted gripper only, or each candidate also with it flipped")
     sim.add_argument("--out", required=True, help="output folder")
     sim.set_defaults(func=_cmd_sim)

@@ -53,19 +53,28 @@ def rollout_progress(env: Env, state: EnvState, candidates: jax.Array, lookahead
     return task_progress(env, copies).reshape(b, k)
 
 
+def with_flipped_grippers(candidates: jax.Array) -> jax.Array:
+    """`[B, K, 7]` -> `[B, 2K, 7]`: the candidates, then the same with the gripper command 1 - g."""
+    return jnp.concatenate([candidates, candidates.at[..., -1].set(1.0 - candidates[..., -1])], axis=1)
+
+
 @dataclasses.dataclass(frozen=True)
 class SimOracle:
     """Selector that needs the env state: `select(rng, observations, instructions, env_state)`.
 
-    propose(rng, observations, instructions) -> candidates `[B, K, 7]`.
+    propose(rng, observations, instructions) -> candidates `[B, K, 7]`. With `both_grippers`, each
+    candidate is also tried with the gripper command flipped (2K copies): RoboMonkey's candidates share
+    one voted gripper, so without it the oracle can move the arm but never choose when to grasp.
     """
 
     env: Env
     propose: Callable[[jax.Array, dict, jax.Array], jax.Array]
     lookahead: int = 1
+    both_grippers: bool = False
     needs_env_state = True
 
     def select(self, rng, observations, instructions, env_state: EnvState) -> jax.Array:
-
         cands = self.propose(rng, observations, instructions)
+        if self.both_grippers:
+            cands = with_flipped_grippers(cands)
         return argmax_pick(cands, rollout_progress(self.env, env_state, cands, self.lookahead))

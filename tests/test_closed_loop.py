@@ -93,3 +93,8 @@ def test_verdict_against_greedy_needs_separated_intervals():
     assert verdict(pooled({"a": {"greedy": m(0, 8), "x": m(1, 8)}})["x"], {"success_rate": 0, "wilson_95": (0, 0.32)}) \
         == "ahead, not significant"
     assert any("x: 18/32" in line and "**beats**" in line for line in verdict_lines(metrics))
+
+
+def test_oracle_gripper_mode_is_checked():
+    with pytest.raises(ConfigError, match="--oracle-grippers must be vote or both"):
+        EvalConfig(tasks=("put_carrot_on_plate",), policy="P", selectors=("sim-oracle",), oracle_grippers="maybe")

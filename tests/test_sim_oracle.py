@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from sim_mjx import env as env_lib
-from sim_mjx.oracle import SimOracle, rollout_progress
+from sim_mjx.oracle import SimOracle, rollout_progress, with_flipped_grippers
 
 TASK = "put_carrot_on_plate"
 
@@ -52,3 +52,12 @@ def test_oracle_lookahead_matches_stepping_each_candidate_alone_and_picks_the_be
     # Moving toward the source is the better move in both envs, and the oracle acts on it.
     assert (want.reshape(2, 2)[:, 1] > want.reshape(2, 2)[:, 0]).all()
     np.testing.assert_array_equal(np.asarray(picked), np.asarray(cands[:, 1]))
+
+
+def test_flipped_grippers_double_the_candidates_and_change_only_the_gripper():
+    cands = jnp.asarray(np.random.default_rng(0).uniform(size=(3, 4, 7)).astype(np.float32)).at[..., 6].set(1.0)
+    both = np.asarray(with_flipped_grippers(cands))
+    assert both.shape == (3, 8, 7)
+    np.testing.assert_array_equal(both[:, :4], np.asarray(cands))
+    np.testing.assert_array_equal(both[:, 4:, :6], np.asarray(cands)[..., :6])
+    assert np.all(both[:, 4:, 6] == 0.0)
