@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import os
 import sys
 from typing import Callable
@@ -247,16 +246,12 @@ def _score_jit(graphdef, state, images, prompt, tokens):
 
 
 def _read_config(run: str) -> dict:
+    from rmjax.train import read_run_config
+
     if not os.path.isdir(run):
         raise ConfigError(f"verifier run directory {run!r} does not exist")
+    resolved = read_run_config(run)
     path = os.path.join(run, "config.json")
-    if not os.path.exists(path):
-        raise ConfigError(f"{run!r} has no config.json; is it a run of 'rmjax verifier train'?")
-    try:
-        with open(path) as f:
-            resolved = json.load(f)
-    except json.JSONDecodeError as e:
-        raise ConfigError(f"{path} is not valid JSON: {e}") from e
     missing = [k for k in ("model", "train", "loader") if k not in resolved]
     if missing:
         raise ConfigError(f"{path} lacks {missing}; is {run!r} a verifier run (not a base policy)?")

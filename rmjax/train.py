@@ -407,8 +407,11 @@ def read_run_config(run_dir: str) -> dict:
     if not os.path.exists(path):
         raise ConfigError(f"run {run_dir!r} has no config.json; is it a folder written by 'rmjax verifier train' "
                           f"or 'rmjax convert llava'?")
-    with open(path) as f:
-        return json.load(f)
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{path} is not valid JSON: {e}") from e
 
 
 def restore_newest(run_dir: str, abstract_state):
