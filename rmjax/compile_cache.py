@@ -3,7 +3,7 @@
 MJX programs take one to two minutes to compile on a CPU and the same programs come back in every
 command of a flow (the env step in `sim demos`, `eval sim` and `sweep sim`; the policy sampler in
 `prefs generate` and the evaluations). With the cache a second compile of the same program is a
-file read: measured on the 2-core CPU, an `eval sim` of 8 envs went from 134 s to 30 s.
+file read: measured on the loaded 2-core CPU, an `eval sim` of 8 envs, 10 steps, greedy, went from 134 s to 30 s.
 """
 
 from __future__ import annotations
