@@ -100,8 +100,16 @@ TARGETS = {
 # Sizes per mode
 
 
-def sizes(quick: bool) -> dict:
-    """Everything that differs between the paper-scale run and the CPU smoke run."""
+def sizes(quick: bool, groups: int | None = None) -> dict:
+    """Everything that differs between the paper-scale run and the CPU smoke run; `groups`
+    replaces the train paths' G (groups of K candidates per step)."""
+    sz = _sizes(quick)
+    if groups:
+        sz["groups"] = groups
+    return sz
+
+
+def _sizes(quick: bool) -> dict:
     if quick:
         return {"verifier": "tiny", "policy": "tiny", "score_batches": "16,128", "repeats": 3,
                 "train": {"preset": "tiny", "lora_rank": 0}, "train_lora": {"preset": "tiny", "lora_rank": 8},
@@ -225,6 +233,7 @@ def worker_train(args, sz) -> dict:
     """bench_train's grouped and per-pair steps for the path's preset (`sz["train"]` or `sz["train_lora"]`),
     with this suite's dtypes, remat and prompt lengths."""
     import jax
+    import jax.numpy as jnp
 
     from experiments import bench_train
     from experiments.bench_latency import LLAMA_SUFFIX_TOKENS, LLAMA_TEXT_TOKENS, shorten_prompt
@@ -254,9 +263,18 @@ def worker_train(args, sz) -> dict:
             row = {**base, "mode": mode}
             step = state = None
             try:
-                step, state, _ = bench_train.make_step(cfg, mode)
-                dt, flops, loss = bench_train.time_step(step, state, (images, prompt, tokens, nrmse), sz["steps"])
+                batch = (images, prompt, tokens, nrmse)
                 g, k = sz["groups"], sz["k"]
+                step, state, model, parts = bench_train.make_step(cfg, mode, parts=True)
+                if mode == "grouped" and not args.no_attribution:
+                    # Where the step's time goes: loss alone, loss + gradients (the rest is the
+                    # update), and the step's Linear matmuls timed alone at their shapes.
+                    row.update(bench_train.time_parts(parts, state, batch, sz["steps"]))
+                    gemms = bench_train.step_gemms(cfg, model, g, k, base["prefix_tokens"], base["suffix_tokens"],
+                                                   mode)
+                    row["gemm"] = bench_train.time_gemms(gemms, jnp.bfloat16 if gpu else jnp.float32)
+                parts = model = None
+                dt, flops, loss = bench_train.time_step(step, state, batch, sz["steps"])
                 comps = g * k * (k - 1) // 2 if mode == "grouped" else g * k // 2
                 row.update(step_s=dt, comparisons=comps, comparisons_per_s=comps / dt, xla_flops=flops, loss=loss)
             except Exception as e:  # noqa: BLE001 -- one OOM row must not end the others
@@ -264,7 +282,7 @@ def worker_train(args, sz) -> dict:
                     raise
                 row["error"] = "out of memory: " + str(e).splitlines()[0][:300]
             finally:
-                step = state = None
+                step = state = model = parts = None
                 jax.clear_caches()
             rows.append(row)
             print(f"train {preset} r={rank} {mode}: {json.dumps({k: v for k, v in row.items() if k != 'config'})}",
@@ -413,7 +431,7 @@ def run_worker(args) -> int:
     from rmjax import compile_cache
 
     compile_cache.enable()
-    sz = sizes(args.quick)
+    sz = sizes(args.quick, args.groups)
     result = WORKERS[args.worker](args, sz)
     result["device"] = probe_device_inline()
     with open(os.path.join(args.out, "raw", f"{args.worker}.json"), "w") as f:
@@ -447,7 +465,8 @@ def jobs(path: str, args, sz: dict, raw: str) -> list[tuple[str, list[str]]]:
     py = sys.executable
     lengths = [] if args.byte_prompt else ["--llama-lengths"]
     me = [py, os.path.abspath(__file__), "--out", args.out, "--task", args.task] + (["--quick"] if args.quick else []) \
-        + (["--byte-prompt"] if args.byte_prompt else [])
+        + (["--byte-prompt"] if args.byte_prompt else []) + (["--no-attribution"] if args.no_attribution else []) \
+        + (["--groups", str(args.groups)] if args.groups else [])
     if path == "score":
         return [("score", [py, os.path.join(HERE, "bench_latency.py"), "--verifier-preset", sz["verifier"],
                            "--policy-preset", sz["policy"], "--parts", "verifier", "--batches", sz["score_batches"],
@@ -592,6 +611,15 @@ def rows_train(jobs_out, peak) -> list[dict]:
         note = (f"{_si(w['flops'], 'FLOP')}, {_si(w['bytes'], 'B')} per step counted "
                 f"(XLA: {_si(r.get('xla_flops', 0), 'FLOP')}); ")
         note += f"MFU {100 * mfu:.1f}%" if mfu is not None else "MFU n/a"
+        if r.get("gemm") and step:
+            # The measured floor: the step's Linear matmuls alone, at the rate this card reaches on
+            # their shapes (attention, norms, the update and everything else come on top of it).
+            gm = r["gemm"]
+            note += (f"; where the time goes: loss {_seconds(r['forward_s'])}, + gradients {_seconds(r['grad_s'])}, "
+                     f"+ update {_seconds(step - r['grad_s'])}; its Linear matmuls alone take {_seconds(gm['seconds'])} "
+                     f"({_si(gm['flops'] / gm['seconds'], 'FLOP/s')}), so MFU can be at most "
+                     f"{100 * w['flops'] / gm['seconds'] / peak['bf16']:.0f}% with these shapes on this card"
+                     if peak else "")
         if r["mode"] == "per-pair" and grouped and grouped.get("comparisons_per_s") and r.get("comparisons_per_s"):
             note += f"; grouped / per-pair = {grouped['comparisons_per_s'] / r['comparisons_per_s']:.1f}x"
         out.append(_row(path, f"train step {name}, {r['mode']}, G={r['groups']} K={r['k']}"
@@ -714,6 +742,10 @@ def main(argv=None) -> int:
                         "write the table), later ones are recorded as skipped")
     p.add_argument("--task", default="put_carrot_on_plate", help="sim scene")
     p.add_argument("--byte-prompt", action="store_true", help="time the byte tokenizer's prompt lengths")
+    p.add_argument("--groups", type=int, default=None,
+                   help="train paths: groups of K candidates per step (default 8; 2 with --quick)")
+    p.add_argument("--no-attribution", action="store_true",
+                   help="train paths: skip timing the grouped step's parts (loss, gradients) and its matmuls alone")
     p.add_argument("--no-fp32-check", dest="fp32_check", action="store_false",
                    help="skip bench_latency's strict fp32 scoring check (saves a 7B fp32 build and compile)")
     p.add_argument("--peak", choices=sorted(PEAKS), default=None,
@@ -761,7 +793,7 @@ def main(argv=None) -> int:
     except Exception as e:  # noqa: BLE001
         device = {"platform": "unknown", "device_kind": str(e)[:200]}
     peak = PEAKS[args.peak] if args.peak else device_peak(device)
-    sz = sizes(args.quick)
+    sz = sizes(args.quick, args.groups)
     if bench.get("quick", args.quick) != args.quick or bench.get("device", device) != device:
         bench["paths"] = {}  # never one table of two sizes or two machines
     bench.update(device=device, peak=peak, quick=args.quick, sizes=sz, args=vars(args),

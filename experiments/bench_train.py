@@ -42,47 +42,149 @@ def inputs(cfg, groups: int, k: int, seed: int = 0):
             jnp.asarray(rng.uniform(size=(groups, k)), jnp.float32))
 
 
-def make_step(cfg, mode: str):
+def loss_fn(mode: str):
+    """`loss(model, images [G, H, W, 3], prompt, tokens [G, K, 7], nrmse [G, K])` of one formulation:
+    "grouped" (prefix once per group, all C(K,2) comparisons) or "per-pair" (LLaVA-RLHF's: each
+    comparison as two full sequences; groups of K become K/2 pairs each)."""
+
+    def loss(m, images, prompt, tokens, nrmse):
+        if mode == "grouped":
+            rewards = m(images, prompt, tokens)
+            return grouped_margin_bradley_terry(rewards, nrmse, jnp.ones_like(nrmse, bool), 0.1)[0]
+        g, k = tokens.shape[:2]
+        pair_tokens = tokens.reshape(g * k // 2, 2, 7)
+        rep = lambda x: jnp.repeat(x, k // 2, axis=0)  # noqa: E731
+        pair_prompt = PromptBatch(rep(prompt.prefix_ids), rep(prompt.prefix_mask), prompt.suffix_ids,
+                                  prompt.image_index)
+        r = m.score_full(rep(images), pair_prompt, pair_tokens)
+        return margin_bradley_terry(r[:, 0], r[:, 1], jnp.full(r.shape[0], 0.1), 0.1)
+
+    return loss
+
+
+def make_step(cfg, mode: str, parts: bool = False):
+    """(jitted train step `(state, *batch) -> (state, loss)`, state, model); with `parts`, also
+    {"forward": loss only, "grad": loss and gradients without the update}, for attributing the step."""
     model = build_verifier(cfg, 0)
     opt = nnx.Optimizer(model, optax.adam(2e-5), wrt=trainable_filter(cfg.lora))
     graphdef, state = nnx.split((model, opt))
     trainable = trainable_filter(cfg.lora)
+    loss = loss_fn(mode)
 
-    def step(state, images, prompt, tokens, nrmse):
+    def step(state, *batch):
         model, opt = nnx.merge(graphdef, state)
-
-        def loss_fn(m):
-            if mode == "grouped":
-                rewards = m(images, prompt, tokens)
-                return grouped_margin_bradley_terry(rewards, nrmse, jnp.ones_like(nrmse, bool), 0.1)[0]
-            # Per pair: (winner, loser) as two full sequences; groups of K become K/2 pairs each.
-            g, k = tokens.shape[:2]
-            pair_tokens = tokens.reshape(g * k // 2, 2, 7)
-            rep = lambda x: jnp.repeat(x, k // 2, axis=0)
-            pair_prompt = PromptBatch(rep(prompt.prefix_ids), rep(prompt.prefix_mask), prompt.suffix_ids,
-                                      prompt.image_index)
-            r = m.score_full(rep(images), pair_prompt, pair_tokens)
-            return margin_bradley_terry(r[:, 0], r[:, 1], jnp.full(r.shape[0], 0.1), 0.1)
-
-        loss, grads = nnx.value_and_grad(loss_fn, argnums=nnx.DiffState(0, trainable))(model)
+        value, grads = nnx.value_and_grad(loss, argnums=nnx.DiffState(0, trainable))(model, *batch)
         opt.update(model, grads)
-        return nnx.state((model, opt)), loss
+        return nnx.state((model, opt)), value
 
-    return jax.jit(step, donate_argnums=(0,)), state, model
+    jitted = jax.jit(step, donate_argnums=(0,))
+    if not parts:
+        return jitted, state, model
+
+    def forward(state, *batch):
+        return loss(nnx.merge(graphdef, state)[0], *batch)
+
+    def grad(state, *batch):
+        model = nnx.merge(graphdef, state)[0]
+        value, grads = nnx.value_and_grad(loss, argnums=nnx.DiffState(0, trainable))(model, *batch)
+        return value, grads
+
+    return jitted, state, model, {"forward": jax.jit(forward), "grad": jax.jit(grad)}
 
 
 def time_step(step, state, args, steps: int):
-    compiled = step.lower(state, *args).compile()
+    """(seconds per step, XLA's FLOPs of the step, last loss): compiled once, a warm-up, then the mean of `steps`."""
+    compiled = step.lower(state, *args).compile()  # called directly below: one compile, not two
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float(cost.get("flops", 0.0)) if cost else 0.0
-    state, loss = step(state, *args)  # warm-up
+    state, loss = compiled(state, *args)  # warm-up
     jax.block_until_ready(loss)
     t0 = time.perf_counter()
     for _ in range(steps):
-        state, loss = step(state, *args)
+        state, loss = compiled(state, *args)
     jax.block_until_ready(loss)
     return (time.perf_counter() - t0) / steps, flops, float(loss)
+
+
+def time_parts(parts: dict, state, args, steps: int) -> dict:
+    """Seconds of each of `make_step(..., parts=True)`'s functions (loss only; loss + gradients),
+    compiled once, a warm-up, then the mean of `steps` calls. The step minus "grad" is the update."""
+    out = {}
+    for name, fn in parts.items():
+        compiled = fn.lower(state, *args).compile()
+        jax.block_until_ready(compiled(state, *args))
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            y = compiled(state, *args)
+        jax.block_until_ready(y)
+        out[f"{name}_s"] = (time.perf_counter() - t0) / steps
+        del compiled, y
+    return out
+
+
+def step_gemms(cfg, model, groups: int, k: int, prefix: int, suffix: int, mode: str) -> dict:
+    """Every matrix product one training step runs, as {(M, K, N): count}: `model`'s Linear kernels
+    and LoRA adapters, each at the rows that pass through it, in the forward pass, the input
+    gradient (dX, [M, N] x [N, K]) and the weight gradient (dW, [K, M] x [M, N]) where the weight
+    trains; remat adds a second forward of the rematerialized towers. Under LoRA the frozen ViT
+    and projector need no backward at all (nothing before them trains). Attention's batched
+    products are left out (they are not Linear layers); `experiments/bench_suite.py` times these
+    shapes alone for the step's matmul floor on the card it runs on."""
+    from rmjax.models.lora import LoRALinear
+
+    n_img = cfg.vit.num_patches + 1
+    if mode == "grouped":
+        images, dec_rows = groups, groups * prefix + groups * k * suffix
+    else:  # per-pair: G*K full sequences, one image per pair
+        images, dec_rows = groups * k // 2, groups * k * (prefix + suffix)
+    lora = cfg.lora is not None
+    out: dict = {}
+
+    def add(m, kk, n, trains, needs_dx, recompute):
+        shape = lambda *x: tuple(int(v) for v in x)  # noqa: E731
+        for key, times in ((shape(m, kk, n), 1 + recompute), (shape(m, n, kk), needs_dx), (shape(kk, m, n), trains)):
+            if times:
+                out[key] = out.get(key, 0) + times
+
+    for path, node in nnx.iter_graph(model):
+        tower = path[0] if path else ""
+        rows = {"vit": images * n_img, "projector": images * cfg.vit.num_tokens, "decoder": dec_rows}.get(tower)
+        if rows is None:
+            continue
+        frozen_tower = lora and tower != "decoder"
+        recompute = int(cfg.remat and tower != "projector" and not frozen_tower)
+        if isinstance(node, LoRALinear):
+            (d_in, r), d_out = node.lora_a.shape, node.lora_b.shape[1]
+            add(rows, d_in, r, True, True, recompute)
+            add(rows, r, d_out, True, True, recompute)
+        elif isinstance(node, nnx.Linear):
+            d_in, d_out = node.kernel.shape
+            trains = not (lora or frozen_tower)
+            add(rows, d_in, d_out, trains, not frozen_tower, recompute)
+    return out
+
+
+def time_gemms(shapes: dict, dtype=jnp.bfloat16, repeats: int = 20) -> dict:
+    """Seconds of each `(M, K, N)` product alone (`[M, K] @ [K, N]`, `dtype` in and out, fp32
+    accumulation), the mean of `repeats` back-to-back calls after a warm-up; and their total
+    weighted by count: the least time the step's Linear layers take at the rate this device
+    reaches on these shapes."""
+    mm = jax.jit(lambda a, b: jnp.matmul(a, b, preferred_element_type=jnp.float32).astype(dtype))
+    per, total = {}, 0.0
+    for (m, kk, n), count in sorted(shapes.items()):
+        a, b = jnp.ones((m, kk), dtype), jnp.ones((kk, n), dtype)
+        jax.block_until_ready(mm(a, b))
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            y = mm(a, b)
+        jax.block_until_ready(y)
+        dt = (time.perf_counter() - t0) / repeats
+        per[f"{m}x{kk}x{n}"] = {"count": count, "s": dt, "tflops": 2 * m * kk * n / dt / 1e12}
+        total += count * dt
+        del a, b, y
+    flops = sum(2 * m * kk * n * c for (m, kk, n), c in shapes.items())
+    return {"seconds": total, "flops": float(flops), "shapes": per}
 
 
 def main(argv=None) -> int:

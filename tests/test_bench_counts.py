@@ -1,0 +1,68 @@
+"""The benchmark suite's work counts, against hand-counted shapes and XLA's own cost analysis.
+
+The floors and MFU figures in BENCHMARKS.md are only as good as these counts."""
+
+import jax
+import pytest
+
+from experiments import bench_train
+from experiments.bench_suite import verifier_work
+from rmjax.models.lora import LoRAConfig
+from rmjax.models.verifier import build_verifier, count_params, verifier_preset
+
+G, K, T, S = 2, 4, 30, 10  # groups, candidates, prefix tokens, suffix tokens
+
+
+def gemms(**overrides):
+    cfg = verifier_preset("tiny", **overrides)
+    return cfg, bench_train.step_gemms(cfg, build_verifier(cfg, 0), G, K, T, S, "grouped")
+
+
+def test_full_fine_tuning_counts_forward_and_both_gradients():
+    cfg, out = gemms()
+    d, n_l = cfg.decoder, cfg.decoder.num_layers
+    m = G * T + G * K * S  # decoder rows: each prefix once, then every candidate's suffix
+    # q and o are 64 x 64 in `tiny`: forward [M,64]x[64,64] and dX [M,64]x[64,64] share a key.
+    assert d.width == d.num_heads * d.hd == 64
+    assert out[(m, 64, 64)] == n_l * 2 * 2
+    assert out[(64, m, 64)] == n_l * 2  # their weight gradients
+    kv = d.num_kv_heads * d.hd
+    assert out[(m, 64, kv)] == n_l * 2 and out[(m, kv, 64)] == n_l * 2 and out[(64, m, kv)] == n_l * 2
+    # The ViT's rows: one image per group, CLS + patches.
+    n_img = G * (cfg.vit.num_patches + 1)
+    assert out[(64, n_img, 128)] == cfg.vit.num_used_layers  # fc1 weight gradient (64 -> 128)
+
+
+def test_remat_adds_one_forward_and_lora_freezes_the_towers():
+    cfg, plain = gemms()
+    _, remat = gemms(remat=True)
+    m = G * T + G * K * S
+    assert remat[(m, 64, 64)] == plain[(m, 64, 64)] + cfg.decoder.num_layers * 2
+    _, lora = gemms(lora=LoRAConfig(rank=8, alpha=2.0))
+    n_img = G * (cfg.vit.num_patches + 1)
+    # Frozen ViT: forward only, no weight gradient; frozen decoder kernels: no weight gradient.
+    assert (64, n_img, 128) not in lora and (64, m, 64) not in lora
+    assert lora[(m, 64, 8)] >= cfg.decoder.num_layers  # adapters A: forward (and dX of B's input)
+    assert (64, m, 8) in lora and (8, m, 64) in lora  # adapter weight gradients
+
+
+@pytest.mark.parametrize("train", [False, True])
+def test_counted_flops_match_xla(train):
+    """verifier_work's count of the prefix-shared forward (and training step) against XLA's cost
+    analysis of the same compiled function, on `tiny` (fp32, CPU)."""
+    from experiments.bench_latency import LLAMA_SUFFIX_TOKENS, LLAMA_TEXT_TOKENS, shorten_prompt
+
+    cfg = verifier_preset("tiny")
+    images, prompt, tokens, nrmse = bench_train.inputs(cfg, G, K)
+    prompt = shorten_prompt(prompt, LLAMA_TEXT_TOKENS, LLAMA_SUFFIX_TOKENS)
+    step, state, model, parts = bench_train.make_step(cfg, "grouped", parts=True)
+    fn = step if train else parts["forward"]
+    cost = fn.lower(state, images, prompt, tokens, nrmse).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    prefix = int(prompt.prefix_mask[0].sum()) + cfg.vit.num_tokens
+    w = verifier_work(cfg, prefix, 7 + int(prompt.suffix_ids.shape[0]), groups=G, k=K, formulation="shared",
+                      train=train, trainable=count_params(model), params=count_params(model))
+    # XLA also counts elementwise work (norms, softmax, GELU, Adam), which the count leaves out
+    # (the count is 0.88-0.90 of XLA's here).
+    assert 0.85 < w["flops"] / cost["flops"] <= 1.02, (w["flops"], cost["flops"])
+    jax.clear_caches()
