@@ -24,6 +24,22 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_closed_loop_args(parser: argparse.ArgumentParser) -> None:
+    """The flags `rmjax eval sim` and `rmjax sweep sim` share: what runs, on how many envs, and how."""
+    parser.add_argument("--policy", required=True, help="base policy run directory")
+    parser.add_argument("--verifier", help="verifier run directory (needed by robomonkey and sample-verify)")
+    parser.add_argument("--envs", type=int, default=64, help="envs (episodes) per task and selector or K̂")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the initial states and sampling")
+    parser.add_argument("--n-samples", type=int, default=5,
+                        help="N̂: policy samples per step (RoboMonkey's Gaussian fit)")
+    parser.add_argument("--temperature", type=float, default=1.0, help="policy sampling temperature T")
+    parser.add_argument("--horizon", type=int, help="control steps per episode (default: the task's)")
+    parser.add_argument("--lookahead", type=int, default=1,
+                        help="sim-oracle: control steps each candidate is tried for in a copy of the env")
+    parser.add_argument("--oracle-grippers", default="vote", choices=("vote", "both"),
+                        help="sim-oracle: RoboMonkey's voted gripper only, or each candidate also with it flipped")
+
+
 def register(groups) -> None:
     from experiments.closed_loop import SELECTORS
 
@@ -37,18 +53,8 @@ def register(groups) -> None:
                      "(gripper-to-object plus object-to-goal distance, success bonus). Writes OUT/metrics.json (95%% Wilson "
                      "intervals), OUT/report.md, OUT/success.png and OUT/config.json."))
     sim.add_argument("--task", required=True, help="task name, comma-separated task names, or all")
-    sim.add_argument("--policy", required=True, help="base policy run directory")
-    sim.add_argument("--verifier", help="verifier run directory (needed by robomonkey and sample-verify)")
+    add_closed_loop_args(sim)
     sim.add_argument("--selectors", default="greedy,robomonkey", help=f"comma-separated, from {', '.join(SELECTORS)}")
-    sim.add_argument("--envs", type=int, default=64, help="envs (episodes) per task and selector")
-    sim.add_argument("--seed", type=int, default=0, help="seed of the initial states and sampling")
-    sim.add_argument("--n-samples", type=int, default=5, help="N̂: policy samples per step (RoboMonkey's Gaussian fit)")
     sim.add_argument("--k-candidates", type=int, default=16, help="K̂: candidates scored per step")
-    sim.add_argument("--temperature", type=float, default=1.0, help="policy sampling temperature T")
-    sim.add_argument("--horizon", type=int, help="control steps per episode (default: the task's)")
-    sim.add_argument("--lookahead", type=int, default=1,
-                     help="sim-oracle: control steps each candidate is tried for in a copy of the env")
-    sim.add_argument("--oracle-grippers", default="vote", choices=("vote", "both"),
-                     help="sim-oracle: RoboMonkey's voted gripper only, or each candidate also with it flipped")
     sim.add_argument("--out", required=True, help="output folder")
     sim.set_defaults(func=_cmd_sim)

@@ -37,6 +37,7 @@ class SimSweepConfig:
     temperature: float = 1.0
     horizon: int | None = None
     lookahead: int = 1
+    oracle_grippers: str = "vote"
 
     def __post_init__(self):
         if self.selector not in SWEEP_SELECTORS:
@@ -48,7 +49,8 @@ class SimSweepConfig:
     def eval_config(self, k: int) -> EvalConfig:
         return EvalConfig(tasks=(self.task,), policy=self.policy, verifier=self.verifier, selectors=(self.selector,),
                           envs=self.envs, seed=self.seed, num_samples=self.num_samples, num_candidates=k,
-                          temperature=self.temperature, horizon=self.horizon, lookahead=self.lookahead)
+                          temperature=self.temperature, horizon=self.horizon, lookahead=self.lookahead,
+                          oracle_grippers=self.oracle_grippers)
 
 
 def fit_failure(ks: np.ndarray, failure: np.ndarray) -> dict | None:
@@ -97,7 +99,7 @@ def report(payload: dict, cfg: SimSweepConfig) -> str:
              f"Task `{cfg.task}`, selector `{cfg.selector}`, policy `{cfg.policy}`"
              + (f", verifier `{cfg.verifier}`" if cfg.verifier else "")
              + f"; {cfg.envs} envs per K̂, seed {cfg.seed}, N̂ = {cfg.num_samples}, T = {cfg.temperature}, "
-             f"lookahead {cfg.lookahead}.", "",
+             f"lookahead {cfg.lookahead}, oracle grippers {cfg.oracle_grippers}.", "",
              "| K̂ | successes | rate | 95% Wilson |", "| --- | --- | --- | --- |"]
     for k, s, r, (lo, hi) in zip(payload["k"], payload["successes"], payload["success_rate"], payload["wilson_95"]):
         lines.append(f"| {k} | {s}/{payload['episodes']} | {r:.3f} | [{lo:.3f}, {hi:.3f}] |")

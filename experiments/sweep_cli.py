@@ -7,6 +7,7 @@ import json
 import os
 import sys
 
+from experiments.eval_cli import add_closed_loop_args
 from rmjax.errors import ConfigError
 
 def _cmd_sweep_scaling(args: argparse.Namespace) -> int:
@@ -39,7 +40,8 @@ def _cmd_sweep_sim(args: argparse.Namespace) -> int:
     cfg = SimSweepConfig(task=args.task, policy=os.path.abspath(args.policy), selector=args.selector,
                          verifier=os.path.abspath(args.verifier) if args.verifier else None, ks=ks, envs=args.envs,
                          seed=args.seed, num_samples=args.n_samples, temperature=args.temperature,
-                         horizon=args.horizon, lookahead=args.lookahead)
+                         horizon=args.horizon, lookahead=args.lookahead,
+                         oracle_grippers=args.oracle_grippers)
     payload = sweep(cfg, args.out)
     print(json.dumps({"out": args.out, "k": payload["k"], "success_rate": payload["success_rate"],
                       "fit": payload["fit"]}))
@@ -84,15 +86,8 @@ def register(groups) -> None:
             "and record the success rate with a 95%% Wilson interval; fit log f = log a + b log K̂ to the failure "
             "rate f over the K̂ where f > 0. Writes OUT/sim_scaling.json, sim_scaling.png, report.md, config.json."))
     sim.add_argument("--task", required=True, help="sim_mjx task name")
-    sim.add_argument("--policy", required=True, help="base policy run directory")
+    add_closed_loop_args(sim)
     sim.add_argument("--selector", default="sim-oracle", help="sim-oracle or robomonkey (needs --verifier)")
-    sim.add_argument("--verifier", help="verifier run directory (for robomonkey)")
     sim.add_argument("--k", default="1,2,4,8,16", help="comma-separated candidate counts K̂, increasing")
-    sim.add_argument("--envs", type=int, default=64, help="envs (episodes) per K̂")
-    sim.add_argument("--seed", type=int, default=0, help="seed of the initial states and sampling")
-    sim.add_argument("--n-samples", type=int, default=5, help="N̂: policy samples the Gaussian is fitted on")
-    sim.add_argument("--temperature", type=float, default=1.0, help="policy sampling temperature T")
-    sim.add_argument("--horizon", type=int, help="control steps per episode (default: the task's)")
-    sim.add_argument("--lookahead", type=int, default=1, help="sim-oracle: control steps each candidate is tried for")
     sim.add_argument("--out", required=True, help="output folder")
     sim.set_defaults(func=_cmd_sweep_sim)
