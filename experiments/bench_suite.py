@@ -250,7 +250,8 @@ def worker_train(args, sz) -> dict:
         # stores G*K full sequences of attention otherwise (the 1b try without it needed 94 GiB).
         cfg = verifier_preset(preset, dtype="bfloat16" if gpu else "float32",
                               param_dtype="bfloat16" if (gpu and rank) else "float32",
-                              lora=LoRAConfig(rank=rank, alpha=rank / 4) if rank else None, remat=big)
+                              lora=LoRAConfig(rank=rank, alpha=rank / 4) if rank else None, remat=big,
+                              attention="einsum" if (args.attention == "cudnn" and not gpu) else args.attention)
         images, prompt, tokens, nrmse = bench_train.inputs(cfg, sz["groups"], sz["k"])
         if not args.byte_prompt:
             prompt = shorten_prompt(prompt, LLAMA_TEXT_TOKENS, LLAMA_SUFFIX_TOKENS)
@@ -273,6 +274,12 @@ def worker_train(args, sz) -> dict:
                     gemms = bench_train.step_gemms(cfg, model, g, k, base["prefix_tokens"], base["suffix_tokens"],
                                                    mode)
                     row["gemm"] = bench_train.time_gemms(gemms, jnp.bfloat16 if gpu else jnp.float32)
+                if mode == "grouped" and cfg.attention != "einsum":
+                    # Same weights (same seed), the einsum attention: the loss must agree to bf16 rounding.
+                    ref = bench_train.make_step(dataclasses.replace(cfg, attention="einsum"), mode, parts=True)
+                    want, got = float(ref[3]["forward"](ref[1], *batch)), float(parts["forward"](state, *batch))
+                    row["attention_check"] = {"einsum_loss": want, "loss": got, "rel": abs(got - want) / abs(want)}
+                    ref = None
                 parts = model = None
                 dt, flops, loss = bench_train.time_step(step, state, batch, sz["steps"])
                 comps = g * k * (k - 1) // 2 if mode == "grouped" else g * k // 2
@@ -466,7 +473,7 @@ def jobs(path: str, args, sz: dict, raw: str) -> list[tuple[str, list[str]]]:
     lengths = [] if args.byte_prompt else ["--llama-lengths"]
     me = [py, os.path.abspath(__file__), "--out", args.out, "--task", args.task] + (["--quick"] if args.quick else []) \
         + (["--byte-prompt"] if args.byte_prompt else []) + (["--no-attribution"] if args.no_attribution else []) \
-        + (["--groups", str(args.groups)] if args.groups else [])
+        + (["--groups", str(args.groups)] if args.groups else []) + ["--attention", args.attention]
     if path == "score":
         return [("score", [py, os.path.join(HERE, "bench_latency.py"), "--verifier-preset", sz["verifier"],
                            "--policy-preset", sz["policy"], "--parts", "verifier", "--batches", sz["score_batches"],
@@ -620,10 +627,12 @@ def rows_train(jobs_out, peak) -> list[dict]:
                      f"({_si(gm['flops'] / gm['seconds'], 'FLOP/s')}), so MFU can be at most "
                      f"{100 * w['flops'] / gm['seconds'] / peak['bf16']:.0f}% with these shapes on this card"
                      if peak else "")
+        if r.get("attention_check"):
+            note += f"; loss vs einsum attention on the same weights: rel. diff {r['attention_check']['rel']:.1e}"
         if r["mode"] == "per-pair" and grouped and grouped.get("comparisons_per_s") and r.get("comparisons_per_s"):
             note += f"; grouped / per-pair = {grouped['comparisons_per_s'] / r['comparisons_per_s']:.1f}x"
         out.append(_row(path, f"train step {name}, {r['mode']}, G={r['groups']} K={r['k']}"
-                        + (", remat" if cfg.remat else ""),
+                        + (", remat" if cfg.remat else "") + (f", {cfg.attention} attention" if cfg.attention != "einsum" else ""),
                         fmt(step) if step else r.get("error", "missing"), step, fl, fmt,
                         TARGETS["train_mfu"] + ("; " + TARGETS["train_ratio"] if r["mode"] == "per-pair" else ""),
                         peer=(f"{_rate(peer_cps)} comparisons/s (per-pair)" if peer_cps
@@ -742,6 +751,9 @@ def main(argv=None) -> int:
                         "write the table), later ones are recorded as skipped")
     p.add_argument("--task", default="put_carrot_on_plate", help="sim scene")
     p.add_argument("--byte-prompt", action="store_true", help="time the byte tokenizer's prompt lengths")
+    p.add_argument("--attention", default="einsum", choices=("einsum", "xla", "cudnn"),
+                   help="train paths on a GPU: the decoder's attention (cudnn = fused flash attention; checked "
+                        "against einsum on the same weights)")
     p.add_argument("--groups", type=int, default=None,
                    help="train paths: groups of K candidates per step (default 8; 2 with --quick)")
     p.add_argument("--no-attribution", action="store_true",

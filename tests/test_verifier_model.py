@@ -113,6 +113,31 @@ def test_grouped_query_attention_equals_repeated_heads(tiny):
     assert _rel(forward(mha, images, prompt, tokens), forward(tiny, images, prompt, tokens)) <= 1e-5
 
 
+def test_fused_attention_path_equals_einsum(tiny):
+    """`attention="xla"` (jax.nn.dot_product_attention, the code path "cudnn" takes on a GPU: rows as
+    batch, GQA heads, the shared prefix put in front of each row's keys) gives the einsum path's
+    rewards and gradients, prefix-shared and full-sequence, with real padding in the prompts."""
+    fused = V.build_verifier(dataclasses.replace(TINY, attention="xla"), seed=0)
+    nnx.update(fused, nnx.state(tiny))
+    images, prompt, tokens, _ = _inputs()
+    assert not prompt.prefix_mask.all()
+    assert _rel(forward(fused, images, prompt, tokens), forward(tiny, images, prompt, tokens)) <= 1e-5
+    assert _rel(forward_full(fused, images, prompt, tokens), forward_full(tiny, images, prompt, tokens)) <= 1e-5
+    grad = nnx.jit(nnx.grad(lambda m: m(images, prompt, tokens).sum()))
+    got, want = jax.tree.leaves(grad(fused)), jax.tree.leaves(grad(tiny))
+    scale = max(float(np.max(np.abs(np.asarray(b)))) for b in want)
+    for a, b in zip(got, want):  # some leaves' gradients are ~0 (1e-11): held to the overall scale
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6 * scale)
+
+
+def test_attention_choice_is_validated():
+    with pytest.raises(ConfigError, match="attention must be one of"):
+        dataclasses.replace(TINY, attention="flash")
+    with pytest.raises(ConfigError, match="needs dtype bfloat16"):
+        dataclasses.replace(TINY, attention="cudnn")
+    assert V.VerifierConfig.from_dict({k: v for k, v in TINY.to_dict().items() if k != "attention"}) == TINY
+
+
 LORA_TINY = dataclasses.replace(TINY, lora=LoRAConfig(rank=4, alpha=8.0))
 
 

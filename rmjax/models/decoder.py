@@ -106,7 +106,10 @@ def rotary(x, positions, theta: float):
     return (x32 * jnp.cos(angles) + rotated * jnp.sin(angles)).astype(x.dtype)
 
 
-def attention(q, k, v, mask, shared=None):
+ATTENTION = ("einsum", "xla", "cudnn")
+
+
+def attention(q, k, v, mask, shared=None, impl: str = "einsum"):
     """Causal attention of rows over their own keys and, optionally, a block shared by their group.
 
     q     [G, C, L, KV, R, hd]  queries, heads grouped by the key/value head they read (R = H / KV)
@@ -114,8 +117,13 @@ def attention(q, k, v, mask, shared=None):
     mask  bool, broadcasts to [G, C, L, L]: True where query l may read own key s
     shared: None or (k [G, T, KV, hd], v [G, T, KV, hd], mask bool [G, T]), keys every row of
         group g reads in addition (before its own, in one softmax)
+    impl: "einsum" (the scores materialized, fp32 softmax), or `jax.nn.dot_product_attention` with
+        implementation "xla" or "cudnn" (fused flash attention on NVIDIA GPUs: the [L, L] scores are
+        never stored, which is what bounds memory in training). Every one computes the same function.
     returns [G, C, L, KV, R, hd]
     """
+    if impl != "einsum":
+        return _fused_attention(q, k, v, mask, shared, impl)
     scale = q.shape[-1] ** -0.5
     f32 = jnp.float32
     own = jnp.einsum("gclnrd,gcsnd->gcnrls", q, k, preferred_element_type=f32)
@@ -132,11 +140,32 @@ def attention(q, k, v, mask, shared=None):
     return out
 
 
+def _fused_attention(q, k, v, mask, shared, impl: str):
+    """`attention` through `jax.nn.dot_product_attention`: rows become its batch, heads its
+    [B, L, H, hd] layout (head h = kv * R + r reads key/value head kv, as its GQA does), and a
+    shared block is put in front of each row's own keys, its mask beside the causal one."""
+    g, c, length, kv, r, hd = q.shape
+    rows = g * c
+    qf = q.reshape(rows, length, kv * r, hd)
+    kf, vf = k.reshape(rows, length, kv, hd), v.reshape(rows, length, kv, hd)
+    m = jnp.broadcast_to(mask, (g, c, length, length))
+    if shared is not None:
+        sk, sv, smask = shared
+        t = sk.shape[1]
+        front = lambda x: jnp.broadcast_to(x[:, None], (g, c, t, kv, hd)).reshape(rows, t, kv, hd)  # noqa: E731
+        kf, vf = jnp.concatenate([front(sk), kf], axis=1), jnp.concatenate([front(sv), vf], axis=1)
+        m = jnp.concatenate([jnp.broadcast_to(smask[:, None, None, :], (g, c, length, t)), m], axis=-1)
+    out = jax.nn.dot_product_attention(qf, kf.astype(qf.dtype), vf.astype(qf.dtype),
+                                       mask=m.reshape(rows, 1, length, -1), implementation=impl)
+    return out.reshape(g, c, length, kv, r, hd)
+
+
 class Attention(nnx.Module):
     """q, k, v, o projections (optionally LoRA-adapted) with rotary embeddings on q and k."""
 
-    def __init__(self, cfg: DecoderConfig, lora: LoRAConfig | None, *, dtype, param_dtype, rngs: nnx.Rngs):
-        self.cfg = cfg
+    def __init__(self, cfg: DecoderConfig, lora: LoRAConfig | None, *, dtype, param_dtype, rngs: nnx.Rngs,
+                 impl: str = "einsum"):
+        self.cfg, self.impl = cfg, impl
         d, hd = cfg.width, cfg.hd
         kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
         proj = lambda name, d_in, d_out, axes: maybe_lora(_linear(d_in, d_out, axes, **kw), name, lora, axes,  # noqa: E731
@@ -160,7 +189,7 @@ class Attention(nnx.Module):
         q = rotary(self.q(h).reshape(g, c, length, cfg.num_heads, cfg.hd), positions, cfg.rope_theta)
         q = q.reshape(g, c, length, cfg.num_kv_heads, cfg.num_heads // cfg.num_kv_heads, cfg.hd)
         k, v = self.keys_values(h, positions)
-        out = attention(q, k, v, mask, shared)
+        out = attention(q, k, v, mask, shared, self.impl)
         return self.o(out.reshape(g, c, length, cfg.num_heads * cfg.hd)), (k, v)
 
 
@@ -181,10 +210,11 @@ class MLP(nnx.Module):
 
 
 class DecoderLayer(nnx.Module):
-    def __init__(self, cfg: DecoderConfig, lora: LoRAConfig | None, *, dtype, param_dtype, rngs: nnx.Rngs):
+    def __init__(self, cfg: DecoderConfig, lora: LoRAConfig | None, *, dtype, param_dtype, rngs: nnx.Rngs,
+                 attention: str = "einsum"):
         kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
         self.attn_norm = RMSNorm(cfg.width, cfg.rms_eps, param_dtype=param_dtype)
-        self.attn = Attention(cfg, lora, **kw)
+        self.attn = Attention(cfg, lora, impl=attention, **kw)
         self.mlp_norm = RMSNorm(cfg.width, cfg.rms_eps, param_dtype=param_dtype)
         self.mlp = MLP(cfg, lora, **kw)
 
@@ -203,11 +233,14 @@ class Decoder(nnx.Module):
     """Token embedding, layers, final RMSNorm. Inputs are embeddings, so callers can splice in image tokens."""
 
     def __init__(self, cfg: DecoderConfig, lora: LoRAConfig | None = None, *, dtype: Any = jnp.float32,
-                 param_dtype: Any = jnp.float32, remat: bool = False, rngs: nnx.Rngs):
+                 param_dtype: Any = jnp.float32, remat: bool = False, attention: str = "einsum", rngs: nnx.Rngs):
+        if attention not in ATTENTION:
+            raise ConfigError(f"decoder: attention must be one of {', '.join(ATTENTION)}, got {attention!r}")
         self.cfg, self.dtype, self.remat = cfg, dtype, remat
         self.embed_tokens = nnx.Param(_INIT(rngs.params(), (cfg.vocab_size, cfg.width), param_dtype),
                                       out_sharding=("vocab", "embed"))
-        self.layers = nnx.List([DecoderLayer(cfg, lora, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        self.layers = nnx.List([DecoderLayer(cfg, lora, dtype=dtype, param_dtype=param_dtype, rngs=rngs,
+                                             attention=attention)
                                 for _ in range(cfg.num_layers)])
         self.norm = RMSNorm(cfg.width, cfg.rms_eps, param_dtype=param_dtype)
 

@@ -33,7 +33,7 @@ from rmjax import actions as actions_lib
 from rmjax import tokenizer as tok_lib
 from rmjax.actions import ACTION_DIM, NUM_BINS, ActionStats
 from rmjax.errors import ConfigError
-from rmjax.models.decoder import Decoder, DecoderConfig
+from rmjax.models.decoder import ATTENTION, Decoder, DecoderConfig
 from rmjax.models.lora import TRAINABLE_LORA, HeadParam, LoRAConfig, merge_lora, trainable_filter  # noqa: F401
 from rmjax.models.vit import ViT, ViTConfig, linear, preprocess_images  # noqa: F401
 from rmjax.prompt import PromptBatch, PromptBuilder
@@ -48,6 +48,9 @@ class VerifierConfig:
     `tokenizer`: "byte" (built in, `rmjax.tokenizer.ByteTokenizer`) or a path to a `tokenizer.json`.
     `dtype`: compute dtype ("float32" or "bfloat16"); `param_dtype`: master weights (keep "float32").
     `remat`: recompute each ViT/decoder block in the backward pass (memory for FLOPs).
+    `attention`: how the decoder computes attention, all to the same result (`rmjax.models.decoder.attention`):
+    "einsum" (scores materialized; any device), "xla" or "cudnn" (`jax.nn.dot_product_attention`; "cudnn" is
+    fused flash attention, NVIDIA GPUs only, bf16/fp16 compute).
     """
 
     vit: ViTConfig = ViTConfig()
@@ -57,6 +60,7 @@ class VerifierConfig:
     dtype: str = "float32"
     param_dtype: str = "float32"
     remat: bool = False
+    attention: str = "einsum"
 
     def __post_init__(self):
         for name, kind in (("vit", ViTConfig), ("decoder", DecoderConfig)):
@@ -69,6 +73,10 @@ class VerifierConfig:
                 raise ConfigError(f"verifier config: {name} must be one of {sorted(DTYPES)}, got {getattr(self, name)!r}")
         if not isinstance(self.remat, bool):
             raise ConfigError(f"verifier config: remat must be true or false, got {self.remat!r}")
+        if self.attention not in ATTENTION:
+            raise ConfigError(f"verifier config: attention must be one of {', '.join(ATTENTION)}, got {self.attention!r}")
+        if self.attention == "cudnn" and self.dtype != "bfloat16":
+            raise ConfigError("verifier config: attention 'cudnn' needs dtype bfloat16 (cuDNN's flash attention has no fp32)")
         v = self.decoder.vocab_size
         if self.tokenizer == tok_lib.BUILTIN and v < tok_lib.MIN_VOCAB:
             raise ConfigError(f"verifier config: decoder.vocab_size {v} is too small for the byte tokenizer: it needs "
@@ -184,7 +192,7 @@ class Verifier(nnx.Module):
         kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
         self.vit = ViT(cfg.vit, remat=cfg.remat, **kw)
         self.projector = Projector(cfg.vit.width, cfg.decoder.width, **kw)
-        self.decoder = Decoder(cfg.decoder, cfg.lora, remat=cfg.remat, **kw)
+        self.decoder = Decoder(cfg.decoder, cfg.lora, remat=cfg.remat, attention=cfg.attention, **kw)
         self.head = RewardHead(cfg.decoder.width, param_dtype=param_dtype, rngs=rngs)
 
     def encode_image(self, images):
