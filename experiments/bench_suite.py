@@ -250,7 +250,8 @@ def worker_train(args, sz) -> dict:
         # stores G*K full sequences of attention otherwise (the 1b try without it needed 94 GiB).
         cfg = verifier_preset(preset, dtype="bfloat16" if gpu else "float32",
                               param_dtype="bfloat16" if (gpu and rank) else "float32",
-                              lora=LoRAConfig(rank=rank, alpha=rank / 4) if rank else None, remat=big,
+                              lora=LoRAConfig(rank=rank, alpha=rank / 4) if rank else None,
+                              remat={"auto": big, "on": True, "off": False}[args.remat],
                               attention="einsum" if (args.attention == "cudnn" and not gpu) else args.attention)
         images, prompt, tokens, nrmse = bench_train.inputs(cfg, sz["groups"], sz["k"])
         if not args.byte_prompt:
@@ -473,7 +474,7 @@ def jobs(path: str, args, sz: dict, raw: str) -> list[tuple[str, list[str]]]:
     lengths = [] if args.byte_prompt else ["--llama-lengths"]
     me = [py, os.path.abspath(__file__), "--out", args.out, "--task", args.task] + (["--quick"] if args.quick else []) \
         + (["--byte-prompt"] if args.byte_prompt else []) + (["--no-attribution"] if args.no_attribution else []) \
-        + (["--groups", str(args.groups)] if args.groups else []) + ["--attention", args.attention]
+        + (["--groups", str(args.groups)] if args.groups else []) + ["--attention", args.attention, "--remat", args.remat]
     if path == "score":
         return [("score", [py, os.path.join(HERE, "bench_latency.py"), "--verifier-preset", sz["verifier"],
                            "--policy-preset", sz["policy"], "--parts", "verifier", "--batches", sz["score_batches"],
@@ -754,6 +755,8 @@ def main(argv=None) -> int:
     p.add_argument("--attention", default="einsum", choices=("einsum", "xla", "cudnn"),
                    help="train paths on a GPU: the decoder's attention (cudnn = fused flash attention; checked "
                         "against einsum on the same weights)")
+    p.add_argument("--remat", default="auto", choices=("auto", "on", "off"),
+                   help="train paths: recompute each block in the backward pass (auto: on for 1b and llava-7b)")
     p.add_argument("--groups", type=int, default=None,
                    help="train paths: groups of K candidates per step (default 8; 2 with --quick)")
     p.add_argument("--no-attribution", action="store_true",
