@@ -1,9 +1,11 @@
 """The RLDS reader on datasets the tests write with tfds: good ones, odd ones, and every bad case."""
 
 import dataclasses
+import io
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from data_pipeline import rlds, stats as stats_lib
 from data_pipeline.rlds import ReaderConfig, SkipCounter
@@ -257,3 +259,22 @@ def test_reader_config_is_validated(kw, match, tmp_path):
 def test_not_a_dataset_directory(tmp_path, capsys):
     assert cli.main(["data", "inspect", str(tmp_path)]) == 2
     assert "no tfds dataset" in capsys.readouterr().err
+
+
+def test_batch_decoding_on_threads_equals_one_at_a_time():
+    """decode_images (a thread pool) == decode_image per image, in order; a corrupt image among
+    good ones raises DataError instead of leaving a hole in the batch."""
+    from data_pipeline.images import decode_image, decode_images
+
+    rng = np.random.default_rng(0)
+    blobs = []
+    for i in range(12):
+        buf = io.BytesIO()
+        Image.fromarray(rng.integers(0, 255, (40 + i, 48, 3), dtype=np.uint8)).save(buf, format="PNG")
+        blobs.append(buf.getvalue())
+    batch = decode_images(blobs, (32, 32))
+    assert batch.shape == (12, 32, 32, 3)
+    for i, blob in enumerate(blobs):
+        np.testing.assert_array_equal(batch[i], decode_image(blob, (32, 32)))
+    with pytest.raises(DataError, match="cannot decode image"):
+        decode_images(blobs[:5] + [b"not an image"] + blobs[5:], (32, 32))
