@@ -152,7 +152,8 @@ class _BatchRunner:
 
         self.run = run
 
-    def __call__(self, rng, batch: list[StepTuple]):
+    def launch(self, rng, batch: list[StepTuple]):
+        """Decode and send one batch and start its device work; returns without waiting for it."""
         b = self.cfg.batch_size
         rows = batch + [batch[-1]] * (b - len(batch))  # pad to one shape: one compilation
         obs = {"state": np.stack([t.state for t in rows])}
@@ -162,17 +163,35 @@ class _BatchRunner:
         obs = {k: put(v) for k, v in obs.items()}
         instructions = put(encode_instructions([t.instruction for t in rows], self.instruction_len))
         a_star = put(np.stack([t.action for t in rows]))
-        chosen, err, valid = self.run(rng, obs, instructions, a_star)
-        n = len(batch)
+        return self.run(rng, obs, instructions, a_star)
+
+    @staticmethod
+    def fetch(launched, n: int):
+        """The first `n` rows of a launched batch's (actions, nrmse, valid), on the host."""
+        chosen, err, valid = launched
         return np.asarray(chosen)[:n], np.asarray(err)[:n], np.asarray(valid)[:n]
 
 
 def _shard_groups(runner: _BatchRunner, key, tuples: list[StepTuple]):
     """Groups of one shard, plus its summary counts."""
     groups, comparisons, ties, errs = [], 0, 0, []
-    for b, start in enumerate(range(0, len(tuples), runner.cfg.batch_size)):
-        batch = tuples[start:start + runner.cfg.batch_size]
-        chosen, err, valid = runner(jax.random.fold_in(key, b), batch)
+    size = runner.cfg.batch_size
+    batches = [tuples[start:start + size] for start in range(0, len(tuples), size)]
+
+    def launched():
+        # One batch ahead: the next batch's images decode on the host while the device works on
+        # this one (jax dispatch is asynchronous; `fetch` is where the host waits).
+        ahead = None
+        for b, batch in enumerate(batches):
+            now = runner.launch(jax.random.fold_in(key, b), batch)
+            if ahead is not None:
+                yield ahead
+            ahead = (batches[b], now)
+        if ahead is not None:
+            yield ahead
+
+    for batch, pending in launched():
+        chosen, err, valid = runner.fetch(pending, len(batch))
         for t, a, e, v in zip(batch, chosen, err, valid):
             c, tie = comparison_counts(e, v)
             comparisons += c
