@@ -248,13 +248,22 @@ def build_state(task: Task, cfg: TrainConfig, mesh) -> tuple[Any, Any, Any]:
             optimizer = nnx.Optimizer(model, tx, wrt=task.trainable)
         return nnx.state((model, optimizer))
 
+    graphdef, _, shardings = abstract_train_state(task, cfg, mesh)
+    state = jax.jit(init, out_shardings=shardings)()
+    return graphdef, state, shardings
+
+
+def abstract_train_state(task: Task, cfg: TrainConfig, mesh) -> tuple[Any, Any, Any]:
+    """(graphdef, state of shape-dtype-sharding leaves, shardings) of model + optimizer: nothing
+    is allocated, so a checkpoint can be restored straight into its place."""
+    tx = make_optimizer(cfg)
     with nnx.use_eager_sharding(False):
         abstract = nnx.eval_shape(lambda: (lambda m: (m, nnx.Optimizer(m, tx, wrt=task.trainable)))(
             task.build_model(nnx.Rngs(cfg.seed))))
     graphdef, abstract_state = nnx.split(abstract)
     shardings = state_shardings(abstract_state, mesh)
-    state = jax.jit(init, out_shardings=shardings)()
-    return graphdef, state, shardings
+    placed = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract_state, shardings)
+    return graphdef, placed, shardings
 
 
 def make_train_step(task: Task, cfg: TrainConfig, graphdef, shardings, mesh, batch_example: dict):
@@ -438,6 +447,8 @@ def load_trained(task: Task, cfg: TrainConfig, run_dir: str, devices=None) -> nn
     """The model of `run_dir`'s newest readable checkpoint (written by `fit` with `cfg`), for inference."""
     devices = list(jax.devices() if devices is None else devices)[:1]
     mesh = make_mesh(1, 1, 1, devices=devices)
-    graphdef, state, _ = build_state(task, cfg, mesh)
-    model, _ = nnx.merge(graphdef, restore_newest(run_dir, state))
+    # Restored into shape-only targets: the weights are never initialized first (at 7B that would
+    # be a second model, and an optimizer, of random numbers).
+    graphdef, target, _ = abstract_train_state(task, cfg, mesh)
+    model, _ = nnx.merge(graphdef, restore_newest(run_dir, target))
     return model
