@@ -165,16 +165,19 @@ def run_task(task: str, cfg: EvalConfig, policy, make_score) -> dict:
     out = {}
     for name in cfg.selectors:
         selector = make_selector(name, policy, score_fn, policy.stats, cfg, env)
-        if getattr(selector, "needs_env_state", False):
-            choose = jax.jit(lambda key, image, obs, s: selector.select(key, {"image": image, "state": obs}, instr, s))
-        else:
-            choose = jax.jit(lambda key, image, obs, s: selector.select(key, {"image": image, "state": obs}, instr))
+        extra = (lambda s: (s,)) if getattr(selector, "needs_env_state", False) else (lambda s: ())
+
+        @jax.jit
+        def control(key, state, selector=selector, extra=extra):
+            # One compiled control step: render, observe, select, step (one dispatch per step).
+            obs = {"image": env.render(state), "state": env.observation(state)}
+            return env.step(state, selector.select(key, obs, instr, *extra(state)))
+
         state = env.jit.reset(jax.random.fold_in(jax.random.key(cfg.seed), 0), cfg.envs)  # same starts for all
         key = jax.random.fold_in(jax.random.key(cfg.seed), 1)
         horizon = cfg.horizon or env.config.max_episode_steps
         for t in range(horizon):
-            action = choose(jax.random.fold_in(key, t), env.jit.render(state), env.jit.observation(state), state)
-            state = env.jit.step(state, action)
+            state = control(jax.random.fold_in(key, t), state)
         success = np.asarray(env.jit.success(state))
         k = int(success.sum())
         out[name] = {"episodes": cfg.envs, "successes": k, "success_rate": k / cfg.envs,
