@@ -3,6 +3,7 @@ each beside the floor its FLOPs and bytes allow and a peer timed in the same run
 
     python experiments/bench_suite.py [--quick] [--only score,train,sim,scaling,prefs] [--out DIR]
         [--timeout SECONDS] [--budget SECONDS] [--byte-prompt] [--no-fp32-check] [--peak h100|h200] [--rebuild]
+        [--attention einsum|xla|cudnn] [--remat auto|on|off] [--groups G] [--no-attribution]
 
 Smoke run on a CPU (tiny presets, small sizes; a few minutes):
 

@@ -129,8 +129,10 @@ def step_gemms(cfg, model, groups: int, k: int, prefix: int, suffix: int, mode: 
     gradient (dX, [M, N] x [N, K]) and the weight gradient (dW, [K, M] x [M, N]) where the weight
     trains; remat adds a second forward of the rematerialized towers. Under LoRA the frozen ViT
     and projector need no backward at all (nothing before them trains). Attention's batched
-    products are left out (they are not Linear layers); `experiments/bench_suite.py` times these
-    shapes alone for the step's matmul floor on the card it runs on."""
+    products are left out (they are not Linear layers), and the last decoder layer is counted at
+    every row although the prefill skips its output (its q, o and MLP run on the suffix rows only:
+    about 1/L of the prefix's Linear work over-counted, L the number of layers);
+    `experiments/bench_suite.py` times these shapes alone for the step's matmul floor."""
     from rmjax.models.lora import LoRALinear
 
     n_img = cfg.vit.num_patches + 1
