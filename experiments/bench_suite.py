@@ -617,8 +617,8 @@ def rows_train(jobs_out, peak) -> list[dict]:
         mfu = w["flops"] / step / peak["bf16"] if (step and peak) else None
         grouped = next((x for x in res["rows"] if x["preset"] == r["preset"] and x["lora_rank"] == r["lora_rank"]
                         and x["mode"] == "grouped"), None)
-        note = (f"{_si(w['flops'], 'FLOP')}, {_si(w['bytes'], 'B')} per step counted "
-                f"(XLA: {_si(r.get('xla_flops', 0), 'FLOP')}); ")
+        note = (f"{_si(w['flops'], 'FLOP')}, {_si(w['bytes'], 'B')} per step counted (XLA's cost analysis: "
+                f"{_si(r.get('xla_flops', 0), 'FLOP')}, without the matmuls it hands to cuBLAS on a GPU); ")
         note += f"MFU {100 * mfu:.1f}%" if mfu is not None else "MFU n/a"
         if r.get("gemm") and step:
             # The measured floor: the step's Linear matmuls alone, at the rate this card reaches on

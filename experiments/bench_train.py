@@ -8,9 +8,11 @@ For each preset, on one device, with synthetic inputs of the real shapes:
   group and the K suffixes over its KV cache; the loss forms all C(K,2) comparisons on device;
 - per-pair: what LLaVA-RLHF does, each comparison as two full sequences (prefix repeated), a batch
   of P = G*K/2 pairs (the same number of sequences as the grouped batch of K rows per group).
-Each is one jitted training step (Adam, grads over the trainable set); FLOPs come from XLA's cost
-analysis of the compiled step, and MFU = FLOPs / step time / peak (default: H100 SXM bf16 dense,
-989 TFLOP/s).
+Each is one jitted training step (Adam, grads over the trainable set). FLOPs are counted from the
+model's shapes (`bench_suite.verifier_work`), and MFU = counted FLOPs / step time / peak (default:
+H100 SXM bf16 dense, 989 TFLOP/s). XLA's cost analysis is recorded beside it ("xla_tflops") but is
+not used: on a GPU it leaves out the matmuls it hands to cuBLAS (an H100 run of `1b` reported 5.1
+TFLOP for a step of 66 counted).
 """
 
 from __future__ import annotations
@@ -189,6 +191,16 @@ def time_gemms(shapes: dict, dtype=jnp.bfloat16, repeats: int = 20) -> dict:
     return {"seconds": total, "flops": float(flops), "shapes": per}
 
 
+def counted_flops(cfg, prompt, groups: int, k: int, mode: str, params: int, trainable: int) -> float:
+    """Model FLOPs of one training step, counted from the shapes (what MFU is defined on)."""
+    from experiments.bench_suite import verifier_work
+
+    prefix = int(np.asarray(prompt.prefix_mask)[0].sum()) + cfg.vit.num_tokens
+    suffix = 7 + int(prompt.suffix_ids.shape[0])
+    return verifier_work(cfg, prefix, suffix, groups=groups, k=k, train=True, trainable=trainable, params=params,
+                         formulation="shared" if mode == "grouped" else "per-pair")["flops"]
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--presets", default="tiny,small")
@@ -214,9 +226,12 @@ def main(argv=None) -> int:
             step, state, model = make_step(cfg, mode)
             dt, flops, loss = time_step(step, state, (images, prompt, tokens, nrmse), args.steps)
             comparisons = args.groups * args.k * (args.k - 1) // 2 if mode == "grouped" else args.groups * args.k // 2
-            row = {"preset": preset, "mode": mode, "params": count_params(model), "step_s": dt,
-                   "comparisons_per_s": comparisons / dt, "step_tflops": flops / 1e12,
-                   "mfu": flops / dt / (args.peak_tflops * 1e12), "loss": loss}
+            params = count_params(model)
+            counted = counted_flops(cfg, prompt, args.groups, args.k, mode, params,
+                                    count_params(model, trainable_filter(cfg.lora)))
+            row = {"preset": preset, "mode": mode, "params": params, "step_s": dt,
+                   "comparisons_per_s": comparisons / dt, "step_tflops": counted / 1e12, "xla_tflops": flops / 1e12,
+                   "mfu": counted / dt / (args.peak_tflops * 1e12), "loss": loss}
             rows.append(row)
             print(json.dumps(row), file=sys.stderr)
             with open(args.out, "w") as f:  # after every row: a later out-of-memory keeps what ran

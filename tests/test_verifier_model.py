@@ -130,6 +130,25 @@ def test_fused_attention_path_equals_einsum(tiny):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6 * scale)
 
 
+def test_fused_attention_padding_to_cudnn_lengths_changes_nothing():
+    """The padding the "cudnn" path adds (query and key lengths up to a multiple of 8: cuDNN
+    refuses odd ones in training) leaves the attention unchanged, with and without a shared
+    prefix; run here through the same code with XLA's implementation."""
+    from rmjax.models.decoder import _fused_attention, attention
+
+    rng = np.random.default_rng(0)
+    g, c, length, kv, r, hd, t = 2, 3, 5, 2, 2, 8, 7
+    q = jnp.asarray(rng.normal(size=(g, c, length, kv, r, hd)), jnp.float32)
+    k, v = (jnp.asarray(rng.normal(size=(g, c, length, kv, hd)), jnp.float32) for _ in range(2))
+    mask = jnp.tril(jnp.ones((length, length), bool))[None, None]
+    sk, sv = (jnp.asarray(rng.normal(size=(g, t, kv, hd)), jnp.float32) for _ in range(2))
+    smask = jnp.asarray(rng.random((g, t)) > 0.3).at[:, 0].set(True)
+    for shared in (None, (sk, sv, smask)):
+        want = attention(q, k, v, mask, shared)
+        got = _fused_attention(q, k, v, mask, shared, "xla", pad_to=8)
+        assert _rel(got, want) <= 1e-5
+
+
 def test_attention_choice_is_validated():
     with pytest.raises(ConfigError, match="attention must be one of"):
         dataclasses.replace(TINY, attention="flash")

@@ -140,10 +140,15 @@ def attention(q, k, v, mask, shared=None, impl: str = "einsum"):
     return out
 
 
-def _fused_attention(q, k, v, mask, shared, impl: str):
+def _fused_attention(q, k, v, mask, shared, impl: str, pad_to: int | None = None):
     """`attention` through `jax.nn.dot_product_attention`: rows become its batch, heads its
     [B, L, H, hd] layout (head h = kv * R + r reads key/value head kv, as its GQA does), and a
-    shared block is put in front of each row's own keys, its mask beside the causal one."""
+    shared block is put in front of each row's own keys, its mask beside the causal one.
+
+    cuDNN's flash attention with a mask, in training, takes only even query and key lengths
+    (an H100 refused 491): for "cudnn" both are padded up to a multiple of `pad_to` (default 8),
+    the padded keys masked off and the padded queries' outputs dropped."""
+    pad_to = (8 if impl == "cudnn" else 1) if pad_to is None else pad_to
     g, c, length, kv, r, hd = q.shape
     rows = g * c
     qf = q.reshape(rows, length, kv * r, hd)
@@ -155,9 +160,14 @@ def _fused_attention(q, k, v, mask, shared, impl: str):
         front = lambda x: jnp.broadcast_to(x[:, None], (g, c, t, kv, hd)).reshape(rows, t, kv, hd)  # noqa: E731
         kf, vf = jnp.concatenate([front(sk), kf], axis=1), jnp.concatenate([front(sv), vf], axis=1)
         m = jnp.concatenate([jnp.broadcast_to(smask[:, None, None, :], (g, c, length, t)), m], axis=-1)
-    out = jax.nn.dot_product_attention(qf, kf.astype(qf.dtype), vf.astype(qf.dtype),
-                                       mask=m.reshape(rows, 1, length, -1), implementation=impl)
-    return out.reshape(g, c, length, kv, r, hd)
+    m = m.reshape(rows, 1, length, -1)
+    extra_q, extra_k = -length % pad_to, -m.shape[-1] % pad_to
+    if extra_q or extra_k:
+        seq = lambda x, n: jnp.pad(x, ((0, 0), (0, n), (0, 0), (0, 0)))  # noqa: E731  (pad axis 1)
+        qf, kf, vf = seq(qf, extra_q), seq(kf, extra_k), seq(vf, extra_k)
+        m = jnp.pad(m, ((0, 0), (0, 0), (0, extra_q), (0, extra_k)))  # padding: False, never read
+    out = jax.nn.dot_product_attention(qf, kf.astype(qf.dtype), vf.astype(qf.dtype), mask=m, implementation=impl)
+    return out[:, :length].reshape(g, c, length, kv, r, hd)
 
 
 class Attention(nnx.Module):
