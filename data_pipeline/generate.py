@@ -183,10 +183,10 @@ def _shard_groups(runner: _BatchRunner, key, tuples: list[StepTuple]):
         # this one (jax dispatch is asynchronous; `fetch` is where the host waits).
         ahead = None
         for b, batch in enumerate(batches):
-            now = runner.launch(jax.random.fold_in(key, b), batch)
+            now = (batch, runner.launch(jax.random.fold_in(key, b), batch))
             if ahead is not None:
                 yield ahead
-            ahead = (batches[b], now)
+            ahead = now
         if ahead is not None:
             yield ahead
 

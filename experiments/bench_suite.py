@@ -258,10 +258,10 @@ def worker_train(args, sz) -> dict:
         if not args.byte_prompt:
             prompt = shorten_prompt(prompt, LLAMA_TEXT_TOKENS, LLAMA_SUFFIX_TOKENS)
         abstract = abstract_verifier(cfg)
+        prefix, suffix = bench_train.row_tokens(cfg, prompt)
         base = {"preset": preset, "lora_rank": rank, "config": cfg.to_dict(), "groups": sz["groups"], "k": sz["k"],
                 "params": count_params(abstract), "trainable": count_params(abstract, trainable_filter(cfg.lora)),
-                "prefix_tokens": int(prompt.prefix_mask[0].sum()) + cfg.vit.num_tokens,
-                "suffix_tokens": 7 + int(prompt.suffix_ids.shape[0])}
+                "prefix_tokens": prefix, "suffix_tokens": suffix}
         for mode in ("grouped", "per-pair"):
             row = {**base, "mode": mode}
             step = state = None

@@ -191,12 +191,17 @@ def time_gemms(shapes: dict, dtype=jnp.bfloat16, repeats: int = 20) -> dict:
     return {"seconds": total, "flops": float(flops), "shapes": per}
 
 
+def row_tokens(cfg, prompt) -> tuple[int, int]:
+    """(prefix tokens: image + the first state's text, suffix tokens: 7 actions + suffix text) of
+    one candidate's row, as `bench_suite.verifier_work` counts them."""
+    return int(np.asarray(prompt.prefix_mask)[0].sum()) + cfg.vit.num_tokens, 7 + int(prompt.suffix_ids.shape[0])
+
+
 def counted_flops(cfg, prompt, groups: int, k: int, mode: str, params: int, trainable: int) -> float:
     """Model FLOPs of one training step, counted from the shapes (what MFU is defined on)."""
     from experiments.bench_suite import verifier_work
 
-    prefix = int(np.asarray(prompt.prefix_mask)[0].sum()) + cfg.vit.num_tokens
-    suffix = 7 + int(prompt.suffix_ids.shape[0])
+    prefix, suffix = row_tokens(cfg, prompt)
     return verifier_work(cfg, prefix, suffix, groups=groups, k=k, train=True, trainable=trainable, params=params,
                          formulation="shared" if mode == "grouped" else "per-pair")["flops"]
 

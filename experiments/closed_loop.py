@@ -27,6 +27,7 @@ from rmjax.instructions import encode_instructions
 
 SELECTORS = ("greedy", "sample", "robomonkey", "sample-verify", "majority", "random", "sim-oracle")
 NEEDS_VERIFIER = ("robomonkey", "sample-verify")
+ORACLE_GRIPPERS = ("vote", "both")  # sim oracle: the voted gripper only, or each candidate also flipped
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -66,7 +67,7 @@ class EvalConfig:
             raise ConfigError(f"unknown selectors {bad}; available: {', '.join(SELECTORS)}")
         if any(s in NEEDS_VERIFIER for s in self.selectors) and not self.verifier:
             raise ConfigError(f"selectors {[s for s in self.selectors if s in NEEDS_VERIFIER]} need --verifier RUN")
-        if self.oracle_grippers not in ("vote", "both"):
+        if self.oracle_grippers not in ORACLE_GRIPPERS:
             raise ConfigError(f"--oracle-grippers must be vote or both, got {self.oracle_grippers!r}")
         if self.num_candidates < 1 or self.num_samples < 2 or self.envs < 1 or self.lookahead < 1:
             raise ConfigError(f"need --k-candidates >= 1 (got {self.num_candidates}), --n-samples >= 2 (got "
@@ -165,13 +166,13 @@ def run_task(task: str, cfg: EvalConfig, policy, make_score) -> dict:
     out = {}
     for name in cfg.selectors:
         selector = make_selector(name, policy, score_fn, policy.stats, cfg, env)
-        extra = (lambda s: (s,)) if getattr(selector, "needs_env_state", False) else (lambda s: ())
+        needs_state = getattr(selector, "needs_env_state", False)
 
         @jax.jit
-        def control(key, state, selector=selector, extra=extra):
+        def control(key, state, selector=selector, needs_state=needs_state):
             # One compiled control step: render, observe, select, step (one dispatch per step).
             obs = {"image": env.render(state), "state": env.observation(state)}
-            return env.step(state, selector.select(key, obs, instr, *extra(state)))
+            return env.step(state, selector.select(key, obs, instr, *((state,) if needs_state else ())))
 
         state = env.jit.reset(jax.random.fold_in(jax.random.key(cfg.seed), 0), cfg.envs)  # same starts for all
         key = jax.random.fold_in(jax.random.key(cfg.seed), 1)

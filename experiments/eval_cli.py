@@ -26,6 +26,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 def add_closed_loop_args(parser: argparse.ArgumentParser) -> None:
     """The flags `rmjax eval sim` and `rmjax sweep sim` share: what runs, on how many envs, and how."""
+    from experiments.closed_loop import ORACLE_GRIPPERS
+
     parser.add_argument("--policy", required=True, help="base policy run directory")
     parser.add_argument("--verifier", help="verifier run directory (needed by robomonkey and sample-verify)")
     parser.add_argument("--envs", type=int, default=64, help="envs (episodes) per task and selector or K̂")
@@ -36,7 +38,7 @@ def add_closed_loop_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--horizon", type=int, help="control steps per episode (default: the task's)")
     parser.add_argument("--lookahead", type=int, default=1,
                         help="sim-oracle: control steps each candidate is tried for in a copy of the env")
-    parser.add_argument("--oracle-grippers", default="vote", choices=("vote", "both"),
+    parser.add_argument("--oracle-grippers", default="vote", choices=ORACLE_GRIPPERS,
                         help="sim-oracle: RoboMonkey's voted gripper only, or each candidate also with it flipped")
 
 

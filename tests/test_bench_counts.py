@@ -59,8 +59,8 @@ def test_counted_flops_match_xla(train):
     fn = step if train else parts["forward"]
     cost = fn.lower(state, images, prompt, tokens, nrmse).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    prefix = int(prompt.prefix_mask[0].sum()) + cfg.vit.num_tokens
-    w = verifier_work(cfg, prefix, 7 + int(prompt.suffix_ids.shape[0]), groups=G, k=K, formulation="shared",
+    prefix, suffix = bench_train.row_tokens(cfg, prompt)
+    w = verifier_work(cfg, prefix, suffix, groups=G, k=K, formulation="shared",
                       train=train, trainable=count_params(model), params=count_params(model))
     # XLA also counts elementwise work (norms, softmax, GELU, Adam), which the count leaves out
     # (the count is 0.88-0.90 of XLA's here).
