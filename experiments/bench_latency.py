@@ -3,6 +3,7 @@
     python experiments/bench_latency.py [--verifier-preset tiny] [--policy-preset tiny]
         [--batches 1,2,4,8,16,32,64,128] [--repeats 10] [--dtype auto] [--parts policy,verifier,robomonkey]
         [--num-samples 5] [--num-candidates 16] [--tokenizer byte] [--llama-lengths] [--no-fp32-check]
+        [--attention einsum|xla|cudnn]
         [--out experiments/results/bench_latency_<device>.json]
 
 CPU reference (tiny verifier, tiny policy; writes experiments/results/bench_latency_cpu.json):
@@ -373,6 +374,9 @@ def main(argv=None) -> int:
                         "about what LLaMA's tokenizer makes of this prompt (the byte tokenizer: 257 and 107)")
     p.add_argument("--no-fp32-check", dest="fp32_check", action="store_false",
                    help="in a bf16 run, skip the strict check on an fp32 copy of the verifier")
+    p.add_argument("--attention", default="einsum", choices=("einsum", "xla", "cudnn"),
+                   help="the verifier decoder's attention (cudnn: fused flash attention, bf16 on NVIDIA GPUs; "
+                        "the scoring check then holds it to the fp32 einsum model's scores)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_latency_<device>.json)")
     args = p.parse_args(argv)
@@ -384,7 +388,12 @@ def main(argv=None) -> int:
                                    f"bench_latency_{device_slug()}.json")
     rng = np.random.default_rng(args.seed)
 
-    overrides = {"lora": None, "dtype": dtype, "param_dtype": dtype}
+    attention = args.attention
+    if attention == "cudnn" and (device.platform != "gpu" or dtype != "bfloat16"):
+        print(f"bench_latency: cuDNN attention needs bf16 on an NVIDIA GPU; timing einsum attention on "
+              f"{device.platform} {dtype} instead", file=sys.stderr)
+        attention = "einsum"
+    overrides = {"lora": None, "dtype": dtype, "param_dtype": dtype, "attention": attention}
     if args.tokenizer:
         overrides["tokenizer"] = args.tokenizer
     v_cfg = verifier_preset(args.verifier_preset, **overrides)
@@ -410,7 +419,8 @@ def main(argv=None) -> int:
     v_graphdef, _ = nnx.split(abstract_verifier(v_cfg))
     if dtype != "float32" and args.fp32_check:
         try:
-            g32, s32 = init_verifier(dataclasses.replace(v_cfg, dtype="float32", param_dtype="float32"),
+            g32, s32 = init_verifier(dataclasses.replace(v_cfg, dtype="float32", param_dtype="float32",
+                                                         attention="einsum"),  # cuDNN's is bf16 only
                                      args.seed, device)
             checks.append(check_scoring(g32, s32, v_image_dev, prompt_dev, check_tokens, "float32"))
             v_state = cast_state(s32, DTYPES[dtype])
@@ -440,7 +450,8 @@ def main(argv=None) -> int:
                "jax": jax.__version__}
     result = {"args": vars(args), "machine": machine,
               "verifier": {"preset": args.verifier_preset, "params": count_params(abstract_verifier(v_cfg)),
-                           "dtype": dtype, "tokenizer": v_cfg.tokenizer, "image_size": v_cfg.vit.image_size,
+                           "dtype": dtype, "attention": attention, "tokenizer": v_cfg.tokenizer,
+                           "image_size": v_cfg.vit.image_size,
                            "prefix_tokens": int(prompt.prefix_mask.sum()) + v_cfg.vit.num_patches
                            + int(v_cfg.vit.select_feature == "cls_patch"),
                            "suffix_text_tokens": int(prompt.suffix_ids.shape[0]),

@@ -247,12 +247,10 @@ def worker_train(args, sz) -> dict:
         preset, rank = spec["preset"], spec["lora_rank"]
         big = preset in ("1b", "llava-7b")
         # 7B under LoRA: the frozen base in bf16 (14 GB, not 28), as the paper trains in bf16;
-        # full fine-tuning keeps fp32 master weights. Remat on the big presets: per-pair at 7B
-        # stores G*K full sequences of attention otherwise (the 1b try without it needed 94 GiB).
+        # full fine-tuning keeps fp32 master weights.
         cfg = verifier_preset(preset, dtype="bfloat16" if gpu else "float32",
                               param_dtype="bfloat16" if (gpu and rank) else "float32",
                               lora=LoRAConfig(rank=rank, alpha=rank / 4) if rank else None,
-                              remat={"auto": big, "on": True, "off": False}[args.remat],
                               attention="einsum" if (args.attention == "cudnn" and not gpu) else args.attention)
         images, prompt, tokens, nrmse = bench_train.inputs(cfg, sz["groups"], sz["k"])
         if not args.byte_prompt:
@@ -262,8 +260,29 @@ def worker_train(args, sz) -> dict:
         base = {"preset": preset, "lora_rank": rank, "config": cfg.to_dict(), "groups": sz["groups"], "k": sz["k"],
                 "params": count_params(abstract), "trainable": count_params(abstract, trainable_filter(cfg.lora)),
                 "prefix_tokens": prefix, "suffix_tokens": suffix}
+        # The decoder's attention alone at the grouped step's shapes, forward + backward, for every
+        # implementation this device has (a cuDNN refusal shows here in seconds, before a model is
+        # compiled), each checked against the einsum one. Cheap, so --no-attribution keeps it.
+        calls = bench_train.attention_calls(cfg, sz["groups"], sz["k"], prefix, suffix, "grouped")
+        impls = ("einsum", "einsum-autodiff") + (("cudnn",) if gpu and cfg.dtype == "bfloat16" else ())
+        attention_alone = bench_train.time_attention(cfg, calls, impls)
+        print(f"train {preset} r={rank} attention alone: {json.dumps(attention_alone)}", file=sys.stderr)
+        refused = attention_alone.get(cfg.attention, {}).get("error")
         for mode in ("grouped", "per-pair"):
+            # Remat ("auto") where the activations would not fit an 80 GB card without it: per-pair
+            # on the big presets (G*K full sequences; the 1b try without remat needed 94 GiB) and
+            # 7B grouped; not 1b grouped (11k tokens a step ran without it on an H100, session 3),
+            # where recomputing the forward would only cost time.
+            remat = {"on": True, "off": False}.get(args.remat, big and not (preset == "1b" and mode == "grouped"))
+            cfg = dataclasses.replace(cfg, remat=remat)
+            base["config"] = cfg.to_dict()
             row = {**base, "mode": mode}
+            if mode == "grouped":
+                row["attention_alone"] = attention_alone
+            if refused:  # the model would fail the same way, after minutes of compiling
+                row["error"] = f"{cfg.attention} attention refused at the grouped shapes: {refused}"
+                rows.append(row)
+                continue
             step = state = None
             try:
                 batch = (images, prompt, tokens, nrmse)
@@ -479,7 +498,8 @@ def jobs(path: str, args, sz: dict, raw: str) -> list[tuple[str, list[str]]]:
     if path == "score":
         return [("score", [py, os.path.join(HERE, "bench_latency.py"), "--verifier-preset", sz["verifier"],
                            "--policy-preset", sz["policy"], "--parts", "verifier", "--batches", sz["score_batches"],
-                           "--repeats", str(sz["repeats"]), "--out", os.path.join(raw, "score.json"), *lengths]
+                           "--repeats", str(sz["repeats"]), "--out", os.path.join(raw, "score.json"), *lengths,
+                           "--attention", args.attention]
                  + ([] if args.fp32_check else ["--no-fp32-check"])),
                 ("peer_forward", [py, os.path.join(HERE, "bench_peers.py"), "forward", "--preset", sz["verifier"],
                                   "--candidates", sz["score_batches"], "--repeats", str(max(2, sz["repeats"] // 2)),
@@ -582,7 +602,8 @@ def rows_score(jobs_out, peak) -> list[dict]:
         ms = r["median_ms"] / 1e3 if r and "error" not in r else None
         ps = pr["median_ms"] / 1e3 if pr and "error" not in pr else None
         fmt = _seconds if b == 16 else (lambda s, b=b: f"{b / s:,.0f}/s")  # noqa: E731
-        out.append(_row("score", f"{metric} ({v['preset']}, {v['dtype']}, prefix {prefix} + suffix {suffix} tokens)",
+        attn = "" if v.get("attention", "einsum") == "einsum" else f", {v['attention']} attention"
+        out.append(_row("score", f"{metric} ({v['preset']}, {v['dtype']}{attn}, prefix {prefix} + suffix {suffix} tokens)",
                         (fmt(ms) if ms else (r or {}).get("error", "missing")), ms, fl, fmt, target,
                         peer=(fmt(ps) if ps else (pr or {}).get("error", "missing")), peer_s=ps,
                         note=f"{_si(w['flops'], 'FLOP')}, {_si(w['bytes'], 'B')} counted; check "
@@ -629,6 +650,15 @@ def rows_train(jobs_out, peak) -> list[dict]:
                      f"({_si(gm['flops'] / gm['seconds'], 'FLOP/s')}), so MFU can be at most "
                      f"{100 * w['flops'] / gm['seconds'] / peak['bf16']:.0f}% with these shapes on this card"
                      if peak else "")
+        if r.get("attention_alone"):
+            shown = []
+            for impl, a in r["attention_alone"].items():
+                if "error" in a:
+                    shown.append(f"{impl} refused ({a['error'][:120]})")
+                    continue
+                rel = [c["grad_rel_vs_einsum"] for c in a["calls"].values() if "grad_rel_vs_einsum" in c]
+                shown.append(f"{impl} {_seconds(a['seconds'])}" + (f" (gradients vs einsum: {max(rel):.1e})" if rel else ""))
+            note += "; decoder attention alone, forward + backward over all layers: " + ", ".join(shown)
         if r.get("attention_check"):
             note += f"; loss vs einsum attention on the same weights: rel. diff {r['attention_check']['rel']:.1e}"
         if r["mode"] == "per-pair" and grouped and grouped.get("comparisons_per_s") and r.get("comparisons_per_s"):
@@ -754,14 +784,16 @@ def main(argv=None) -> int:
     p.add_argument("--task", default="put_carrot_on_plate", help="sim scene")
     p.add_argument("--byte-prompt", action="store_true", help="time the byte tokenizer's prompt lengths")
     p.add_argument("--attention", default="einsum", choices=("einsum", "xla", "cudnn"),
-                   help="train paths on a GPU: the decoder's attention (cudnn = fused flash attention; checked "
-                        "against einsum on the same weights)")
+                   help="score and train paths on a GPU: the verifier decoder's attention (cudnn = fused flash "
+                        "attention; checked against einsum on the same weights; einsum on a CPU)")
     p.add_argument("--remat", default="auto", choices=("auto", "on", "off"),
-                   help="train paths: recompute each block in the backward pass (auto: on for 1b and llava-7b)")
+                   help="train paths: recompute each block in the backward pass (auto: on for llava-7b and for "
+                        "per-pair 1b, where the activations would not fit 80 GB otherwise)")
     p.add_argument("--groups", type=int, default=None,
                    help="train paths: groups of K candidates per step (default 8; 2 with --quick)")
     p.add_argument("--no-attribution", action="store_true",
-                   help="train paths: skip timing the grouped step's parts (loss, gradients) and its matmuls alone")
+                   help="train paths: skip timing the grouped step's parts (loss, gradients) and its matmuls alone "
+                        "(two more model compiles; attention alone is still timed)")
     p.add_argument("--no-fp32-check", dest="fp32_check", action="store_false",
                    help="skip bench_latency's strict fp32 scoring check (saves a 7B fp32 build and compile)")
     p.add_argument("--peak", choices=sorted(PEAKS), default=None,

@@ -191,6 +191,91 @@ def time_gemms(shapes: dict, dtype=jnp.bfloat16, repeats: int = 20) -> dict:
     return {"seconds": total, "flops": float(flops), "shapes": per}
 
 
+def attention_calls(cfg, groups: int, k: int, prefix: int, suffix: int, mode: str) -> list[dict]:
+    """The decoder's attention calls in one training step, as `decoder.attention` takes them: name,
+    G, C rows per group, L query tokens a row, T shared keys a group (0: none), and how many layers
+    run it (the prefill skips the last layer's attention: only its keys and values are cached)."""
+    n = cfg.decoder.num_layers
+    if mode == "grouped":
+        return [{"name": "prefill", "g": groups, "c": 1, "length": prefix, "shared": 0, "layers": n - 1},
+                {"name": "extend", "g": groups, "c": k, "length": suffix, "shared": prefix, "layers": n}]
+    return [{"name": "full", "g": groups * k, "c": 1, "length": prefix + suffix, "shared": 0, "layers": n}]
+
+
+def autodiff_attention(q, k, v, mask, shared):
+    """The einsum attention as it was before its backward was written out (session 3): one fp32
+    softmax over the concatenated [shared | own] scores, differentiated by autodiff. Kept here
+    only as the "before" of the comparison `time_attention` makes in one run."""
+    f32 = jnp.float32
+    parts = [jnp.where(mask[:, :, None, None], jnp.einsum("gclnrd,gcsnd->gcnrls", q, k, preferred_element_type=f32),
+                       -1e30)]
+    if shared is not None:
+        sk, sv, smask = shared
+        pre = jnp.einsum("gclnrd,gsnd->gcnrls", q, sk, preferred_element_type=f32)
+        parts.insert(0, jnp.where(smask[:, None, None, None, None, :], pre, -1e30))
+    weights = jax.nn.softmax(jnp.concatenate(parts, -1) * q.shape[-1] ** -0.5, axis=-1).astype(v.dtype)
+    t = 0 if shared is None else shared[0].shape[1]
+    out = jnp.einsum("gcnrls,gcsnd->gclnrd", weights[..., t:], v)
+    return out if shared is None else out + jnp.einsum("gcnrls,gsnd->gclnrd", weights[..., :t], shared[1])
+
+
+def time_attention(cfg, calls: list[dict], impls, repeats: int = 10) -> dict:
+    """Forward + backward of `calls`' attention alone, per implementation in `impls` (those of
+    `decoder.attention`, and "einsum-autodiff": `autodiff_attention`), at the
+    compute dtype, on random q, k, v (causal rows, every shared key valid); total seconds over the
+    layers. Each implementation other than "einsum" is also checked against it on the same inputs
+    (relative max error of the loss's gradients for q, k, v and the shared block), and one that
+    fails to compile or run is recorded with its error instead (cuDNN refuses some shapes)."""
+    from rmjax.models.decoder import attention as rmjax_attention
+
+    attention = lambda q, k, v, mask, shared, impl: (  # noqa: E731
+        autodiff_attention(q, k, v, mask, shared) if impl == "einsum-autodiff" else rmjax_attention(q, k, v, mask, shared, impl))
+    d = cfg.decoder
+    dtype = jnp.dtype(cfg.dtype)
+    kv, r, hd = d.num_kv_heads, d.num_heads // d.num_kv_heads, d.hd
+    out, reference = {}, {}
+    for impl in impls:
+        res = {"seconds": 0.0, "calls": {}}
+        try:
+            for call in calls:
+                g, c, length, t = call["g"], call["c"], call["length"], call["shared"]
+                keys = jax.random.split(jax.random.key(0), 6)
+                q = jax.random.normal(keys[0], (g, c, length, kv, r, hd), dtype)
+                kk, v = (jax.random.normal(x, (g, c, length, kv, hd), dtype) for x in keys[1:3])
+                sk, sv = (jax.random.normal(x, (g, max(t, 1), kv, hd), dtype) for x in keys[3:5])
+                w = jax.random.normal(keys[5], q.shape, jnp.float32)
+                mask = jnp.tril(jnp.ones((length, length), bool))[None, None]
+
+                def loss(q, kk, v, sk, sv, impl=impl, t=t, mask=mask, w=w):
+                    shared = (sk, sv, jnp.ones(sk.shape[:2], bool)) if t else None
+                    return jnp.sum(attention(q, kk, v, mask, shared, impl).astype(jnp.float32) * w)
+
+                fn = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2, 3, 4))).lower(q, kk, v, sk, sv).compile()
+                value, grads = fn(q, kk, v, sk, sv)
+                jax.block_until_ready(grads)
+                t0 = time.perf_counter()
+                for _ in range(repeats):
+                    y = fn(q, kk, v, sk, sv)
+                jax.block_until_ready(y)
+                dt = (time.perf_counter() - t0) / repeats
+                row = {"s": dt, "layers": call["layers"]}
+                if impl == "einsum":
+                    reference[call["name"]] = grads
+                elif call["name"] in reference:
+                    row["grad_rel_vs_einsum"] = max(
+                        float(jnp.max(jnp.abs(a.astype(jnp.float32) - b.astype(jnp.float32)))
+                              / jnp.maximum(jnp.max(jnp.abs(b.astype(jnp.float32))), 1e-30))
+                        for a, b in zip(grads[:3] + (grads[3:] if t else ()),
+                                        reference[call["name"]][:3] + (reference[call["name"]][3:] if t else ())))
+                res["calls"][call["name"]] = row
+                res["seconds"] += dt * call["layers"]
+                del fn, y, grads
+        except Exception as e:  # noqa: BLE001 -- a refused implementation is a result, not a crash
+            res = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}
+        out[impl] = res
+    return out
+
+
 def row_tokens(cfg, prompt) -> tuple[int, int]:
     """(prefix tokens: image + the first state's text, suffix tokens: 7 actions + suffix text) of
     one candidate's row, as `bench_suite.verifier_work` counts them."""

@@ -149,6 +149,68 @@ def test_fused_attention_padding_to_cudnn_lengths_changes_nothing():
         assert _rel(got, want) <= 1e-5
 
 
+def _softmax_attention(q, k, v, mask, shared):
+    """Reference for `decoder.attention`: one softmax over the concatenated [shared | own] scores,
+    differentiated by autodiff."""
+    f32 = jnp.float32
+    scores = [jnp.where(mask[:, :, None, None], jnp.einsum("gclnrd,gcsnd->gcnrls", q, k, preferred_element_type=f32),
+                        -jnp.inf)]
+    values = [jnp.broadcast_to(v, v.shape)]
+    if shared is not None:
+        sk, sv, smask = shared
+        pre = jnp.einsum("gclnrd,gsnd->gcnrls", q, sk, preferred_element_type=f32)
+        scores.insert(0, jnp.where(smask[:, None, None, None, None, :], pre, -jnp.inf))
+        values.insert(0, jnp.broadcast_to(sv[:, None], (sv.shape[0], q.shape[1], *sv.shape[1:])))
+    w = jax.nn.softmax(jnp.concatenate(scores, -1) / np.sqrt(q.shape[-1]), axis=-1)
+    return jnp.einsum("gcnrls,gcsnd->gclnrd", w, jnp.concatenate(values, 2).astype(f32))
+
+
+def test_einsum_attention_gradient_equals_autodiff_of_softmax():
+    """The einsum attention's hand-written backward (scores recomputed, only the softmax max and
+    sum kept) gives autodiff's gradients of a plain concatenated softmax, for q, k, v and the shared
+    block, in fp32 to rounding and in bf16 to bf16 rounding; and in bf16 no matmul of its backward
+    takes an fp32 operand (what autodiff of the forward would run)."""
+    from rmjax.models.decoder import attention
+
+    rng = np.random.default_rng(1)
+    g, c, length, kv, r, hd, t = 2, 3, 5, 2, 2, 8, 7
+    mask = jnp.tril(jnp.ones((length, length), bool))[None, None]
+    smask = jnp.asarray(rng.random((g, t)) > 0.3).at[:, 0].set(True)
+    weight = jnp.asarray(rng.normal(size=(g, c, length, kv, r, hd)), jnp.float32)
+    for dtype, tol in ((jnp.float32, 1e-5), (jnp.bfloat16, 2e-2)):
+        q = jnp.asarray(rng.normal(size=(g, c, length, kv, r, hd)), dtype)
+        k, v = (jnp.asarray(rng.normal(size=(g, c, length, kv, hd)), dtype) for _ in range(2))
+        sk, sv = (jnp.asarray(rng.normal(size=(g, t, kv, hd)), dtype) for _ in range(2))
+        for with_shared in (False, True):
+            def loss(fn):
+                def f(q, k, v, sk, sv):
+                    out = fn(q, k, v, mask, (sk, sv, smask) if with_shared else None)
+                    return jnp.sum(out.astype(jnp.float32) * weight)
+                return jax.jit(jax.value_and_grad(f, argnums=(0, 1, 2, 3, 4)))
+
+            (got_v, got), (want_v, want) = loss(attention)(q, k, v, sk, sv), loss(_softmax_attention)(q, k, v, sk, sv)
+            assert abs(float(got_v) - float(want_v)) <= tol * abs(float(want_v))
+            for name, a, b in zip("q k v shared_k shared_v".split(), got, want):
+                assert a.dtype == dtype, name
+                if not with_shared and name.startswith("shared"):
+                    assert not np.any(np.asarray(a, np.float32)), name
+                    continue
+                assert _rel(a, b) <= tol, (dtype, with_shared, name, _rel(a, b))
+    assert _dot_operand_types(loss(attention).lower(q, k, v, sk, sv).as_text()) == {"bf16"}
+
+
+def _dot_operand_types(hlo: str) -> set:
+    """Element types of every matmul operand in StableHLO text."""
+    import re
+
+    types = set()
+    for line in hlo.splitlines():
+        if "dot_general" in line:
+            operands = re.search(r": \((tensor<[^>]*>), (tensor<[^>]*>)\)", line)
+            types |= {x.rsplit("x", 1)[-1].rstrip(">") for x in operands.groups()}
+    return types
+
+
 def test_attention_choice_is_validated():
     with pytest.raises(ConfigError, match="attention must be one of"):
         dataclasses.replace(TINY, attention="flash")

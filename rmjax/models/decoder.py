@@ -117,27 +117,92 @@ def attention(q, k, v, mask, shared=None, impl: str = "einsum"):
     mask  bool, broadcasts to [G, C, L, L]: True where query l may read own key s
     shared: None or (k [G, T, KV, hd], v [G, T, KV, hd], mask bool [G, T]), keys every row of
         group g reads in addition (before its own, in one softmax)
-    impl: "einsum" (the scores materialized, fp32 softmax), or `jax.nn.dot_product_attention` with
-        implementation "xla" or "cudnn" (fused flash attention on NVIDIA GPUs: the [L, L] scores are
-        never stored, which is what bounds memory in training). Every one computes the same function.
+    impl: "einsum" (the scores materialized, fp32 softmax; `_einsum_attention`), or
+        `jax.nn.dot_product_attention` with implementation "xla" or "cudnn" (fused flash attention
+        on NVIDIA GPUs: the [L, L] scores are never stored, which is what bounds memory in
+        training). Every one computes the same function.
     returns [G, C, L, KV, R, hd]
     """
     if impl != "einsum":
         return _fused_attention(q, k, v, mask, shared, impl)
+    return _einsum_attention(q, k, v, mask, shared)
+
+
+def _scores(q, k, mask, shared):
+    """Scaled, masked fp32 scores of each key block: own [G, C, KV, R, L, L], shared
+    [G, C, KV, R, L, T] (None without a shared block). The shared einsum broadcasts over C."""
     scale = q.shape[-1] ** -0.5
-    f32 = jnp.float32
-    own = jnp.einsum("gclnrd,gcsnd->gcnrls", q, k, preferred_element_type=f32)
-    parts = [jnp.where(mask[:, :, None, None], own, _MASKED)]
+    own = jnp.einsum("gclnrd,gcsnd->gcnrls", q, k, preferred_element_type=jnp.float32) * scale
+    own = jnp.where(mask[:, :, None, None], own, _MASKED)
+    if shared is None:
+        return own, None
+    sk, _, smask = shared
+    pre = jnp.einsum("gclnrd,gsnd->gcnrls", q, sk, preferred_element_type=jnp.float32) * scale
+    return own, jnp.where(smask[:, None, None, None, None, :], pre, _MASKED)
+
+
+def _attend(q, k, v, mask, shared):
+    """(out [G, C, L, KV, R, hd], softmax max and sum [G, C, KV, R, L, 1]): one softmax over both
+    key blocks, taken block by block (no [.., T + L] concatenation is ever built)."""
+    own, pre = _scores(q, k, mask, shared)
+    m = own.max(-1, keepdims=True)
+    if pre is not None:
+        m = jnp.maximum(m, pre.max(-1, keepdims=True))
+    total = jnp.exp(own - m).sum(-1, keepdims=True)
+    if pre is not None:
+        total = total + jnp.exp(pre - m).sum(-1, keepdims=True)
+    weights = lambda s: (jnp.exp(s - m) / total).astype(v.dtype)  # noqa: E731
+    out = jnp.einsum("gcnrls,gcsnd->gclnrd", weights(own), v)
+    if pre is not None:
+        out = out + jnp.einsum("gcnrls,gsnd->gclnrd", weights(pre), shared[1])
+    return out, (m, total)
+
+
+@jax.custom_vjp
+def _einsum_attention(q, k, v, mask, shared):
+    """`attention` with the scores materialized. Its gradient is written out rather than left to
+    autodiff, which would keep the fp32 softmax output for the backward pass and run the score
+    gradients as fp32 x fp32 matmuls (the cotangent of an fp32-accumulated bf16 einsum is fp32).
+    Here the backward recomputes the scores from q and k (one more matmul), keeps only the
+    softmax max and sum ([.., L, 1]), and multiplies the score gradient in the compute dtype with
+    fp32 accumulation, as flash attention does. With fp32 compute it equals autodiff to rounding."""
+    return _attend(q, k, v, mask, shared)[0]
+
+
+def _einsum_attention_fwd(q, k, v, mask, shared):
+    out, (m, total) = _attend(q, k, v, mask, shared)
+    return out, (q, k, v, mask, shared, out, m, total)
+
+
+def _einsum_attention_bwd(res, dout):
+    q, k, v, mask, shared, out, m, total = res
+    f32, scale = jnp.float32, q.shape[-1] ** -0.5
+    own, pre = _scores(q, k, mask, shared)
+    # sum_s p_ls dp_ls = dout_l . out_l (the softmax backward's row term, without the [L, S] product)
+    delta = jnp.moveaxis((dout.astype(f32) * out.astype(f32)).sum(-1), 2, -1)[..., None]
+
+    def block(s, values, spec):
+        """(p in v's dtype, d(raw q.k) in q's dtype) of one key block."""
+        p = jnp.exp(s - m) / total  # 0 where masked
+        dp = jnp.einsum(spec, dout, values, preferred_element_type=f32)
+        return p.astype(v.dtype), (p * (dp - delta) * scale).astype(q.dtype)
+
+    p, ds = block(own, v, "gclnrd,gcsnd->gcnrls")
+    mm = lambda spec, a, b: jnp.einsum(spec, a, b, preferred_element_type=f32)  # noqa: E731
+    dq = mm("gcnrls,gcsnd->gclnrd", ds, k)
+    dk = mm("gcnrls,gclnrd->gcsnd", ds, q)
+    dv = mm("gcnrls,gclnrd->gcsnd", p, dout)
+    dshared = None
     if shared is not None:
-        sk, sv, smask = shared
-        pre = jnp.einsum("gclnrd,gsnd->gcnrls", q, sk, preferred_element_type=f32)
-        parts.insert(0, jnp.where(smask[:, None, None, None, None, :], pre, _MASKED))
-    weights = jax.nn.softmax(jnp.concatenate(parts, axis=-1) * scale, axis=-1).astype(v.dtype)
-    t = 0 if shared is None else shared[0].shape[1]
-    out = jnp.einsum("gcnrls,gcsnd->gclnrd", weights[..., t:], v)
-    if shared is not None:
-        out = out + jnp.einsum("gcnrls,gsnd->gclnrd", weights[..., :t], sv)
-    return out
+        sk, sv, _ = shared
+        p, ds = block(pre, sv, "gclnrd,gsnd->gcnrls")
+        dq = dq + mm("gcnrls,gsnd->gclnrd", ds, sk)
+        dshared = (mm("gcnrls,gclnrd->gsnd", ds, q).astype(sk.dtype), mm("gcnrls,gclnrd->gsnd", p, dout).astype(sv.dtype),
+                   None)
+    return dq.astype(q.dtype), dk.astype(k.dtype), dv.astype(v.dtype), None, dshared
+
+
+_einsum_attention.defvjp(_einsum_attention_fwd, _einsum_attention_bwd)
 
 
 def _fused_attention(q, k, v, mask, shared, impl: str, pad_to: int | None = None):
