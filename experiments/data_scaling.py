@@ -31,8 +31,9 @@ import numpy as np
 
 from data_pipeline import shards
 from experiments.provenance import provenance, provenance_markdown
+from experiments.scaling_law import save_figure, style_axes
 from rmjax.errors import EXIT_USER_ERROR, ConfigError, DataError, UserError
-from rmjax.fileio import atomic_write_figure, atomic_write_json, atomic_write_text
+from rmjax.fileio import atomic_write_json, atomic_write_text
 
 
 @dataclasses.dataclass(frozen=True)
@@ -221,11 +222,7 @@ def plot(result: dict, path: str) -> None:
     thr = pts[0]["heldout"]["delta_threshold"]
     ax.plot(n, [p["heldout"]["clear"]["accuracy"] for p in pts], "s--", label=f"pairs with Δ* > {thr:g}")
     ax.axhline(0.5, color="gray", linewidth=0.8, linestyle=":")
-    ax.set_xscale("log")
-    ax.set_xlabel("training comparisons")
-    ax.set_ylabel("held-out pairwise accuracy")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    style_axes(ax, "training comparisons", "held-out pairwise accuracy", logy=False)
     if sim:
         ax = axes[0][1]
         rate = np.array([p["closed_loop"]["success_rate"] for p in pts])
@@ -233,15 +230,9 @@ def plot(result: dict, path: str) -> None:
         ax.errorbar(n, rate, yerr=[rate - lo, hi - rate], fmt="o-", capsize=3, label="RoboMonkey")
         if result.get("greedy_closed_loop"):
             ax.axhline(result["greedy_closed_loop"]["success_rate"], color="C1", linestyle="--", label="greedy")
-        ax.set_xscale("log")
         ax.set_ylim(0, 1)
-        ax.set_xlabel("training comparisons")
-        ax.set_ylabel("closed-loop success (95% Wilson)")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    atomic_write_figure(fig, path, dpi=130)
-    plt.close(fig)
+        style_axes(ax, "training comparisons", "closed-loop success (95% Wilson)", logy=False)
+    save_figure(fig, path)
 
 
 def report_markdown(result: dict, cfg: DataScalingConfig) -> str:

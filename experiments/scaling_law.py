@@ -175,6 +175,37 @@ def select_tuples(episodes, count: int, seed: int) -> list:
     return chosen
 
 
+def style_axes(ax, xlabel: str, ylabel: str, *, logy: bool = True, title: str | None = None, xticks=None) -> None:
+    """The look every scaling plot shares (this sweep's, `sim_scaling`'s, `data_scaling`'s): log x
+    (and by default log y, where power laws are straight lines), grid on minor ticks too, labels.
+    `xticks`: label exactly these x values, in plain numbers (a sweep's K̂ = 1, 4, 16, ...), instead
+    of matplotlib's "3 x 10^0" minor labels on a range under two decades."""
+    from matplotlib import ticker
+
+    ax.set_xscale("log")
+    if xticks is not None:
+        ax.set_xticks(list(xticks))
+        ax.xaxis.set_major_formatter(ticker.FuncFormatter(lambda x, _: f"{x:,.0f}"))
+        ax.xaxis.set_minor_formatter(ticker.NullFormatter())
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+
+
+def save_figure(fig, path: str, dpi: int = 130) -> None:
+    """Lay out, write the PNG atomically, and free the figure."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    atomic_write_figure(fig, path, dpi=dpi)
+    plt.close(fig)
+
+
 def plot(results: dict, path: str) -> None:
     import matplotlib
 
@@ -191,16 +222,8 @@ def plot(results: dict, path: str) -> None:
         ax.plot(k, r["fit"]["a"] * k ** r["fit"]["b"], "-", color=color, linewidth=1)
         if "greedy_nrmse" in r:
             ax.axhline(r["greedy_nrmse"], color=color, linestyle=":", linewidth=1, label=f"{label} greedy")
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("samples k")
-    ax.set_ylabel("oracle best-of-k NRMSE")
-    ax.set_title("Inference-time scaling: action error vs samples")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    atomic_write_figure(fig, path, dpi=130)
-    plt.close(fig)
+    style_axes(ax, "samples k", "oracle best-of-k NRMSE", title="Inference-time scaling: action error vs samples")
+    save_figure(fig, path)
 
 
 def report(results: dict, cfg: SweepConfig) -> str:

@@ -17,9 +17,9 @@ import os
 import numpy as np
 
 from experiments.closed_loop import EvalConfig, run_task, start
-from experiments.scaling_law import fit_power_law
+from experiments.scaling_law import fit_power_law, save_figure, style_axes
 from rmjax.errors import ConfigError
-from rmjax.fileio import atomic_write_figure, atomic_write_json, atomic_write_text
+from rmjax.fileio import atomic_write_json, atomic_write_text
 
 SWEEP_SELECTORS = ("sim-oracle", "robomonkey")
 
@@ -83,15 +83,8 @@ def plot(payload: dict, path: str) -> None:
     fit = payload["fit"]
     if fit:
         right.plot(ks, fit["a"] * ks.astype(float) ** fit["b"], "-", label=f"fit b = {fit['b']:.3f}")
-    right.set_xscale("log")
-    right.set_yscale("log")
-    right.set_xlabel("candidates K̂")
-    right.set_ylabel("failure rate")
-    right.grid(True, which="both", alpha=0.3)
-    right.legend(fontsize=8)
-    fig.tight_layout()
-    atomic_write_figure(fig, path, dpi=120)
-    plt.close(fig)
+    style_axes(right, "candidates K̂", "failure rate", xticks=ks)
+    save_figure(fig, path, dpi=120)
 
 
 def report(payload: dict, cfg: SimSweepConfig) -> str:
