@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 # Keep TensorFlow quiet and on the CPU; it only reads RLDS here.
 export TF_CPP_MIN_LOG_LEVEL := 2
 
-.PHONY: test demo venv bench-data clean
+.PHONY: test demo venv bench-data gpu-wheels clean
 
 venv: $(STAMP)
 
@@ -26,6 +26,20 @@ demo: $(STAMP)
 
 bench-data: $(STAMP)
 	$(PY) experiments/bench_data.py
+
+# What the GPU machine (Python 3.12, JAX/flax/optax/orbax/torch already there) lacks, as wheels in
+# .whl/ at the versions requirements.txt pins, for the device calls in BENCHMARKS.md to carry.
+GPU_WHEELS := tqdm mujoco mujoco-core mujoco-studio mujoco-mjx glfw PyOpenGL trimesh grain array_record portpicker treescope
+GPU_PLATFORMS := $(foreach n,28 27 17,--platform manylinux_2_$(n)_x86_64) --platform manylinux2014_x86_64 \
+	--platform manylinux1_x86_64 --platform any
+gpu-wheels:
+	mkdir -p .whl
+	for name in $(GPU_WHEELS); do \
+	  spec=$$(grep -i -E "^$$name==" requirements.txt) || { echo "$$name is not pinned in requirements.txt"; exit 2; }; \
+	  $(PYTHON) -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+	    $(GPU_PLATFORMS) -d .whl "$$spec" || exit 1; \
+	done
+	du -sh .whl
 
 clean:
 	rm -rf $(VENV) .pytest_cache

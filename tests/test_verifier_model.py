@@ -130,23 +130,40 @@ def test_fused_attention_path_equals_einsum(tiny):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6 * scale)
 
 
-def test_fused_attention_padding_to_cudnn_lengths_changes_nothing():
-    """The padding the "cudnn" path adds (query and key lengths up to a multiple of 8: cuDNN
-    refuses odd ones in training) leaves the attention unchanged, with and without a shared
-    prefix; run here through the same code with XLA's implementation."""
+def test_fused_attention_masks_and_cudnn_padding_change_nothing():
+    """The fused path's encoding of the masks (causal + one padding length per row, or the rows' own
+    keys first and a shared causal bias over [own | prefix] with the prefix's padding as a length)
+    and the padding the "cudnn" path adds (query and key lengths up to a multiple of 8: cuDNN with a
+    bias refuses odd ones in training) give the einsum attention's outputs and gradients, with
+    valid-first key padding that differs by row; run here through the same code with XLA's
+    implementation. A per-row own mask beside a shared block is refused (it has no such encoding)."""
     from rmjax.models.decoder import _fused_attention, attention
 
     rng = np.random.default_rng(0)
     g, c, length, kv, r, hd, t = 2, 3, 5, 2, 2, 8, 7
     q = jnp.asarray(rng.normal(size=(g, c, length, kv, r, hd)), jnp.float32)
     k, v = (jnp.asarray(rng.normal(size=(g, c, length, kv, hd)), jnp.float32) for _ in range(2))
-    mask = jnp.tril(jnp.ones((length, length), bool))[None, None]
     sk, sv = (jnp.asarray(rng.normal(size=(g, t, kv, hd)), jnp.float32) for _ in range(2))
-    smask = jnp.asarray(rng.random((g, t)) > 0.3).at[:, 0].set(True)
-    for shared in (None, (sk, sv, smask)):
-        want = attention(q, k, v, mask, shared)
-        got = _fused_attention(q, k, v, mask, shared, "xla", pad_to=8)
-        assert _rel(got, want) <= 1e-5
+    causal = jnp.tril(jnp.ones((length, length), bool))[None, None]
+    own_valid = jnp.arange(length)[None, None] < jnp.asarray([[5, 3, 4], [2, 5, 5]])[..., None]  # [G, C, L]
+    smask = jnp.arange(t)[None] < jnp.asarray([[7], [4]])  # valid-first, a different length per group
+    weight = jnp.asarray(rng.normal(size=q.shape), jnp.float32)
+    cases = [(causal & own_valid[:, :, None, :], None), (causal, (sk, sv, smask))]
+    for pad_to in (1, 8):
+        for mask, shared in cases:
+            def loss(fn):
+                def f(q, k, v, sk, sv):
+                    sh = None if shared is None else (sk, sv, smask)
+                    return jnp.sum(fn(q, k, v, mask, sh) * weight)
+                return jax.value_and_grad(f, argnums=(0, 1, 2, 3, 4))
+
+            want = loss(lambda *a: attention(*a))(q, k, v, sk, sv)
+            got = loss(lambda *a: _fused_attention(*a, "xla", pad_to=pad_to))(q, k, v, sk, sv)
+            assert abs(float(got[0]) - float(want[0])) <= 1e-5 * abs(float(want[0]))
+            for a, b in zip(got[1], want[1]):
+                assert _rel(a, b) <= 1e-5 if np.any(np.asarray(b)) else not np.any(np.asarray(a))
+    with pytest.raises(ValueError, match="one for all rows"):
+        _fused_attention(q, k, v, causal & own_valid[:, :, None, :], (sk, sv, smask), "xla")
 
 
 def _softmax_attention(q, k, v, mask, shared):

@@ -120,7 +120,8 @@ def attention(q, k, v, mask, shared=None, impl: str = "einsum"):
     impl: "einsum" (the scores materialized, fp32 softmax; `_einsum_attention`), or
         `jax.nn.dot_product_attention` with implementation "xla" or "cudnn" (fused flash attention
         on NVIDIA GPUs: the [L, L] scores are never stored, which is what bounds memory in
-        training). Every one computes the same function.
+        training). Every one computes the same function, the fused ones for valid-first key
+        masks (real keys, then padding), the layout `Verifier` gives its prefixes.
     returns [G, C, L, KV, R, hd]
     """
     if impl != "einsum":
@@ -205,33 +206,54 @@ def _einsum_attention_bwd(res, dout):
 _einsum_attention.defvjp(_einsum_attention_fwd, _einsum_attention_bwd)
 
 
-def _fused_attention(q, k, v, mask, shared, impl: str, pad_to: int | None = None):
-    """`attention` through `jax.nn.dot_product_attention`: rows become its batch, heads its
-    [B, L, H, hd] layout (head h = kv * R + r reads key/value head kv, as its GQA does), and a
-    shared block is put in front of each row's own keys, its mask beside the causal one.
+_BIAS_MASKED = -(2.0 ** 41)  # what JAX's own mask-to-bias uses for bf16 (cuDNN mishandles -inf - -inf)
 
-    cuDNN's flash attention with a mask, in training, takes only even query and key lengths
-    (an H100 refused 491): for "cudnn" both are padded up to a multiple of `pad_to` (default 8),
-    the padded keys masked off and the padded queries' outputs dropped."""
-    pad_to = (8 if impl == "cudnn" else 1) if pad_to is None else pad_to
+
+def _fused_attention(q, k, v, mask, shared, impl: str, pad_to: int | None = None):
+    """`attention` through `jax.nn.dot_product_attention` ("xla", or "cudnn": flash attention),
+    with the masks in the forms cuDNN takes natively. Rows become its batch and heads its
+    [B, L, H, hd] layout (head h = kv * R + r reads key/value head kv, as its GQA does).
+
+    Key masks must be valid-first (each row's real keys, then its padding; `Verifier` lays its
+    prefixes out so): they are read as one length per row.
+    - No shared block (prefill, full sequences): `mask` is causal & key-valid; it goes in as
+      cuDNN's causal + padding masks (`is_causal`, `key_value_seq_lengths`), no bias at all.
+    - A shared block (the K candidates over their group's prefix): keys are each row's own, then
+      its group's prefix, so the padding length (L + the prefix's real keys) masks the prefix's
+      padding; `mask` (causality among a row's own keys, the same for every row: leading dims 1)
+      is an additive bias [1, H, L, L + T] shared by the batch, the bias shape cuDNN's backward
+      supports. cuDNN with a bias in training takes only even lengths (an H100 refused 491), so
+      for "cudnn" both lengths are padded to a multiple of `pad_to` (default 8): padded keys lie
+      beyond the padding length, padded queries read every key and their outputs are dropped."""
     g, c, length, kv, r, hd = q.shape
     rows = g * c
     qf = q.reshape(rows, length, kv * r, hd)
     kf, vf = k.reshape(rows, length, kv, hd), v.reshape(rows, length, kv, hd)
-    m = jnp.broadcast_to(mask, (g, c, length, length))
-    if shared is not None:
-        sk, sv, smask = shared
-        t = sk.shape[1]
-        front = lambda x: jnp.broadcast_to(x[:, None], (g, c, t, kv, hd)).reshape(rows, t, kv, hd)  # noqa: E731
-        kf, vf = jnp.concatenate([front(sk), kf], axis=1), jnp.concatenate([front(sv), vf], axis=1)
-        m = jnp.concatenate([jnp.broadcast_to(smask[:, None, None, :], (g, c, length, t)), m], axis=-1)
-    m = m.reshape(rows, 1, length, -1)
-    extra_q, extra_k = -length % pad_to, -m.shape[-1] % pad_to
+    if shared is None:
+        lengths = jnp.broadcast_to(mask[:, :, -1, :].sum(-1), (g, c)).reshape(rows).astype(jnp.int32)
+        out = jax.nn.dot_product_attention(qf, kf.astype(qf.dtype), vf.astype(qf.dtype), is_causal=True,
+                                           key_value_seq_lengths=lengths, implementation=impl)
+        return out.reshape(g, c, length, kv, r, hd)
+    if mask.shape[:2] != (1, 1):
+        raise ValueError(f"fused attention over a shared block: the rows' own mask must be one for all rows "
+                         f"(shape [1, 1, L, L]), got {mask.shape}")
+    sk, sv, smask = shared
+    t = sk.shape[1]
+    behind = lambda x, own: jnp.concatenate(  # noqa: E731  [rows, L + T, KV, hd]: own keys, then the prefix
+        [own, jnp.broadcast_to(x[:, None], (g, c, t, kv, hd)).reshape(rows, t, kv, hd)], axis=1)
+    kf, vf = behind(sk, kf), behind(sv, vf)
+    lengths = jnp.broadcast_to(length + smask.sum(-1)[:, None], (g, c)).reshape(rows).astype(jnp.int32)
+    allowed = jnp.concatenate([jnp.broadcast_to(mask[0, 0], (length, length)), jnp.ones((length, t), bool)], axis=1)
+    pad_to = (8 if impl == "cudnn" else 1) if pad_to is None else pad_to
+    extra_q, extra_k = -length % pad_to, -(length + t) % pad_to
     if extra_q or extra_k:
         seq = lambda x, n: jnp.pad(x, ((0, 0), (0, n), (0, 0), (0, 0)))  # noqa: E731  (pad axis 1)
         qf, kf, vf = seq(qf, extra_q), seq(kf, extra_k), seq(vf, extra_k)
-        m = jnp.pad(m, ((0, 0), (0, 0), (0, extra_q), (0, extra_k)))  # padding: False, never read
-    out = jax.nn.dot_product_attention(qf, kf.astype(qf.dtype), vf.astype(qf.dtype), mask=m, implementation=impl)
+        allowed = jnp.pad(allowed, ((0, extra_q), (0, extra_k)), constant_values=True)  # beyond `lengths`
+    bias = jnp.where(allowed, 0.0, _BIAS_MASKED).astype(qf.dtype)
+    bias = jnp.broadcast_to(bias, (1, kv * r, *allowed.shape))
+    out = jax.nn.dot_product_attention(qf, kf.astype(qf.dtype), vf.astype(qf.dtype), bias=bias,
+                                       key_value_seq_lengths=lengths, implementation=impl)
     return out[:, :length].reshape(g, c, length, kv, r, hd)
 
 

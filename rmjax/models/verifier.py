@@ -200,18 +200,18 @@ class Verifier(nnx.Module):
         return self.projector(self.vit(self.cfg.vit.preprocess(images)))
 
     def prefix(self, images, prompt: PromptBatch):
-        """Prefix embeddings `[G, T, D]`, key mask `[G, T]` and positions `[G, T]`, T = P + N.
+        """Prefix embeddings `[G, T, D]`, key mask `[G, T]` and positions `[G, T]`, T = P + N,
+        valid-first: each row's real tokens in order, then its padding (`_valid_first`).
 
-        Image tokens go in at `prompt.image_index`; positions count real tokens only (padding
-        repeats its predecessor's position and is masked), so padding changes no result."""
+        Image tokens go in at `prompt.image_index`; positions count real tokens only, so padding
+        changes no result."""
         img = self.encode_image(images)
         text = self.decoder.embed(jnp.asarray(prompt.prefix_ids))
         b = prompt.image_index
         x = jnp.concatenate([text[:, :b], img.astype(text.dtype), text[:, b:]], axis=1)
         m = jnp.asarray(prompt.prefix_mask, bool)
         mask = jnp.concatenate([m[:, :b], jnp.ones(img.shape[:2], bool), m[:, b:]], axis=1)
-        positions = jnp.maximum(jnp.cumsum(mask, axis=1) - 1, 0)
-        return x, mask, positions
+        return _valid_first(x, mask)
 
     def suffix_ids(self, prompt: PromptBatch, action_tokens):
         """Per-candidate suffix ids `[G, K, 7 + S]`: the action tokens, then the shared suffix text."""
@@ -243,9 +243,24 @@ class Verifier(nnx.Module):
         k, length = ids.shape[1], ids.shape[2]
         rows = jnp.concatenate([jnp.repeat(x, k, axis=0), self.decoder.embed(ids).reshape(g * k, length, d)], axis=1)
         row_mask = jnp.concatenate([jnp.repeat(mask, k, axis=0), jnp.ones((g * k, length), bool)], axis=1)
-        positions = jnp.maximum(jnp.cumsum(row_mask, axis=1) - 1, 0)
+        rows, row_mask, positions = _valid_first(rows, row_mask)  # the prefix's padding moves behind the suffix
         h = self.decoder(rows, positions, row_mask)
-        return self.head(h[:, -1]).reshape(g, k)
+        last = row_mask.sum(axis=1) - 1  # [G*K]: the last suffix token of each row
+        return self.head(jnp.take_along_axis(h, last[:, None, None], axis=1)[:, 0]).reshape(g, k)
+
+
+def _valid_first(x, mask):
+    """Rows reordered so their real tokens come first, in order, and the padding last: `x [B, T, D]`,
+    `mask [B, T]` -> (x, mask, positions `[B, T]`), positions counting real tokens (padding: beyond).
+
+    Attention depends on token order only through the causal mask, which keeps the real tokens'
+    order, and positions travel with the tokens, so no result changes. What it buys: a key mask
+    that is one length per row, which cuDNN's fused attention takes as its own padding mask instead
+    of an additive bias (see `rmjax.models.decoder._fused_attention`)."""
+    order = jnp.argsort(~mask, axis=1, stable=True)
+    positions = jnp.arange(mask.shape[1], dtype=jnp.int32)[None]
+    return (jnp.take_along_axis(x, order[..., None], axis=1), jnp.take_along_axis(mask, order, axis=1),
+            jnp.broadcast_to(positions, mask.shape))
 
 
 # ---------------------------------------------------------------------------------------------
