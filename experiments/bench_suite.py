@@ -656,11 +656,15 @@ def rows_train(jobs_out, peak) -> list[dict]:
                 if "error" in a:
                     shown.append(f"{impl} refused ({a['error'][:120]})")
                     continue
-                rel = [c["grad_rel_vs_einsum"] for c in a["calls"].values() if "grad_rel_vs_einsum" in c]
-                shown.append(f"{impl} {_seconds(a['seconds'])}" + (f" (gradients vs einsum: {max(rel):.1e})" if rel else ""))
+                checked = [c for c in a["calls"].values() if "grad_rel_vs_einsum" in c]
+                verdict = ("" if not checked else f" (gradients vs einsum: {max(c['grad_rel_vs_einsum'] for c in checked):.1e}, "
+                           + ("within tolerance)" if all(c["grad_check_passed"] for c in checked) else "**FAILED**)"))
+                shown.append(f"{impl} {_seconds(a['seconds'])}{verdict}")
             note += "; decoder attention alone, forward + backward over all layers: " + ", ".join(shown)
         if r.get("attention_check"):
-            note += f"; loss vs einsum attention on the same weights: rel. diff {r['attention_check']['rel']:.1e}"
+            rel = r["attention_check"]["rel"]  # bf16 rounding moves a loss of ~0.7 by ~1e-3
+            note += (f"; loss vs einsum attention on the same weights: rel. diff {rel:.1e}, "
+                     + ("within 1e-2" if rel <= 1e-2 else "**FAILED** (over 1e-2)"))
         if r["mode"] == "per-pair" and grouped and grouped.get("comparisons_per_s") and r.get("comparisons_per_s"):
             note += f"; grouped / per-pair = {grouped['comparisons_per_s'] / r['comparisons_per_s']:.1f}x"
         out.append(_row(path, f"train step {name}, {r['mode']}, G={r['groups']} K={r['k']}"

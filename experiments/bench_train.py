@@ -219,13 +219,17 @@ def autodiff_attention(q, k, v, mask, shared):
     return out if shared is None else out + jnp.einsum("gcnrls,gsnd->gclnrd", weights[..., :t], shared[1])
 
 
+GRAD_TOLERANCE = {"float32": 1e-4, "bfloat16": 5e-2}  # attention gradients vs the einsum ones, relative max
+
+
 def time_attention(cfg, calls: list[dict], impls, repeats: int = 10) -> dict:
     """Forward + backward of `calls`' attention alone, per implementation in `impls` (those of
     `decoder.attention`, and "einsum-autodiff": `autodiff_attention`), at the
     compute dtype, on random q, k, v (causal rows, every shared key valid); total seconds over the
-    layers. Each implementation other than "einsum" is also checked against it on the same inputs
-    (relative max error of the loss's gradients for q, k, v and the shared block), and one that
-    fails to compile or run is recorded with its error instead (cuDNN refuses some shapes)."""
+    layers. Each implementation other than "einsum" is also checked against it on the same inputs:
+    the relative max error of the loss's gradients for q, k, v and the shared block must be within
+    `GRAD_TOLERANCE` of the dtype (bf16: rounding of the score gradients, ~1%). One that fails to
+    compile or run is recorded with its error instead (cuDNN refuses some shapes)."""
     from rmjax.models.decoder import attention as rmjax_attention
 
     attention = lambda q, k, v, mask, shared, impl: (  # noqa: E731
@@ -251,7 +255,7 @@ def time_attention(cfg, calls: list[dict], impls, repeats: int = 10) -> dict:
                     return jnp.sum(attention(q, kk, v, mask, shared, impl).astype(jnp.float32) * w)
 
                 fn = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2, 3, 4))).lower(q, kk, v, sk, sv).compile()
-                value, grads = fn(q, kk, v, sk, sv)
+                _, grads = fn(q, kk, v, sk, sv)
                 jax.block_until_ready(grads)
                 t0 = time.perf_counter()
                 for _ in range(repeats):
@@ -262,11 +266,11 @@ def time_attention(cfg, calls: list[dict], impls, repeats: int = 10) -> dict:
                 if impl == "einsum":
                     reference[call["name"]] = grads
                 elif call["name"] in reference:
-                    row["grad_rel_vs_einsum"] = max(
-                        float(jnp.max(jnp.abs(a.astype(jnp.float32) - b.astype(jnp.float32)))
-                              / jnp.maximum(jnp.max(jnp.abs(b.astype(jnp.float32))), 1e-30))
-                        for a, b in zip(grads[:3] + (grads[3:] if t else ()),
-                                        reference[call["name"]][:3] + (reference[call["name"]][3:] if t else ())))
+                    rel = max(float(jnp.max(jnp.abs(a.astype(jnp.float32) - b.astype(jnp.float32)))
+                                    / jnp.maximum(jnp.max(jnp.abs(b.astype(jnp.float32))), 1e-30))
+                              for a, b in zip(grads[:3] + (grads[3:] if t else ()),
+                                              reference[call["name"]][:3] + (reference[call["name"]][3:] if t else ())))
+                    row.update(grad_rel_vs_einsum=rel, grad_check_passed=rel <= GRAD_TOLERANCE[dtype.name])
                 res["calls"][call["name"]] = row
                 res["seconds"] += dt * call["layers"]
                 del fn, y, grads

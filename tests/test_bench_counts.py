@@ -66,3 +66,24 @@ def test_counted_flops_match_xla(train):
     # (the count is 0.88-0.90 of XLA's here).
     assert 0.85 < w["flops"] / cost["flops"] <= 1.02, (w["flops"], cost["flops"])
     jax.clear_caches()
+
+
+def test_attention_alone_checks_each_implementation_against_einsum(monkeypatch):
+    """`time_attention` (the suite's attention-alone figure and cuDNN pre-flight) times every
+    implementation at the step's attention calls, passes the ones that match einsum's gradients,
+    fails one that does not, and records a refused one instead of crashing."""
+    cfg = verifier_preset("tiny")
+    calls = bench_train.attention_calls(cfg, G, K, T, S, "grouped")
+    n = cfg.decoder.num_layers
+    assert [(c["name"], c["c"], c["length"], c["shared"], c["layers"]) for c in calls] == \
+        [("prefill", 1, T, 0, n - 1), ("extend", K, S, T, n)]
+    assert bench_train.attention_calls(cfg, G, K, T, S, "per-pair")[0]["g"] == G * K
+    out = bench_train.time_attention(cfg, calls, ("einsum", "einsum-autodiff", "xla", "bogus"), repeats=1)
+    for impl in ("einsum-autodiff", "xla"):
+        assert all(c["grad_check_passed"] for c in out[impl]["calls"].values()), out[impl]
+        assert out[impl]["seconds"] > 0
+    assert "error" in out["bogus"]
+    wrong = bench_train.autodiff_attention
+    monkeypatch.setattr(bench_train, "autodiff_attention", lambda q, *a: wrong(q * 1.5, *a))  # a scale bug
+    out = bench_train.time_attention(cfg, calls, ("einsum", "einsum-autodiff"), repeats=1)
+    assert not any(c["grad_check_passed"] for c in out["einsum-autodiff"]["calls"].values())

@@ -251,12 +251,13 @@ class Verifier(nnx.Module):
 
 def _valid_first(x, mask):
     """Rows reordered so their real tokens come first, in order, and the padding last: `x [B, T, D]`,
-    `mask [B, T]` -> (x, mask, positions `[B, T]`), positions counting real tokens (padding: beyond).
+    `mask [B, T]` -> (x, mask, positions `[B, T]`). A real token's position is then its index: the
+    number of real tokens before it, as it was before the reorder (padding gets the indices beyond).
 
-    Attention depends on token order only through the causal mask, which keeps the real tokens'
-    order, and positions travel with the tokens, so no result changes. What it buys: a key mask
-    that is one length per row, which cuDNN's fused attention takes as its own padding mask instead
-    of an additive bias (see `rmjax.models.decoder._fused_attention`)."""
+    Attention sees token order only through the causal mask, and the real tokens keep theirs, so no
+    result changes. What it buys: a key mask that is one length per row, which cuDNN's fused
+    attention takes as its own padding mask instead of an additive bias
+    (`rmjax.models.decoder._fused_attention`)."""
     order = jnp.argsort(~mask, axis=1, stable=True)
     positions = jnp.arange(mask.shape[1], dtype=jnp.int32)[None]
     return (jnp.take_along_axis(x, order[..., None], axis=1), jnp.take_along_axis(mask, order, axis=1),
