@@ -268,54 +268,68 @@ def worker_train(args, sz) -> dict:
         attention_alone = bench_train.time_attention(cfg, calls, impls)
         print(f"train {preset} r={rank} attention alone: {json.dumps(attention_alone)}", file=sys.stderr)
         refused = attention_alone.get(cfg.attention, {}).get("error")
+        batch = (images, prompt, tokens, nrmse)
         for mode in ("grouped", "per-pair"):
-            # Remat ("auto") where the activations would not fit an 80 GB card without it: per-pair
-            # on the big presets (G*K full sequences; the 1b try without remat needed 94 GiB) and
-            # 7B grouped; not 1b grouped (11k tokens a step ran without it on an H100, session 3),
-            # where recomputing the forward would only cost time.
-            remat = {"on": True, "off": False}.get(args.remat, big and not (preset == "1b" and mode == "grouped"))
-            cfg = dataclasses.replace(cfg, remat=remat)
-            base["config"] = cfg.to_dict()
-            row = {**base, "mode": mode}
-            if mode == "grouped":
-                row["attention_alone"] = attention_alone
-            if refused:  # the model would fail the same way, after minutes of compiling
-                row["error"] = f"{cfg.attention} attention refused at the grouped shapes: {refused}"
+            # Remat "auto": the grouped step first without it (recomputing the forward only costs
+            # time; the einsum attention keeps no [L, S] tensor for the backward, so 7B grouped at
+            # G = 8 should fit an 80 GB card) and with it only if that runs out of memory; per-pair
+            # on the big presets always with it (G*K full sequences: the 1b try without needed 94 GiB).
+            tries = {"on": [True], "off": [False]}.get(args.remat, [False, True] if mode == "grouped" else [big])
+            no_remat_error = None
+            for i, remat in enumerate(tries):
+                cfg = dataclasses.replace(cfg, remat=remat)
+                row = {**base, "config": cfg.to_dict(), "mode": mode}
+                if mode == "grouped":
+                    row["attention_alone"] = attention_alone
+                if no_remat_error:
+                    row["no_remat_error"] = no_remat_error
+                if refused:  # the model would fail the same way, after minutes of compiling
+                    row["error"] = f"{cfg.attention} attention refused at the grouped shapes: {refused}"
+                    rows.append(row)
+                    break
+                try:
+                    row.update(_train_row(cfg, mode, batch, sz, attribute=mode == "grouped" and not args.no_attribution,
+                                          gemm_dtype=jnp.bfloat16 if gpu else jnp.float32, prefix=prefix, suffix=suffix))
+                except Exception as e:  # noqa: BLE001 -- one OOM row must not end the others
+                    if not is_oom(e):
+                        raise
+                    row["error"] = "out of memory: " + str(e).splitlines()[0][:300]
+                finally:
+                    jax.clear_caches()
+                print(f"train {preset} r={rank} {mode} remat={remat}: "
+                      f"{json.dumps({k: v for k, v in row.items() if k != 'config'})}", file=sys.stderr)
+                if "error" in row and i < len(tries) - 1:
+                    no_remat_error = row["error"]  # retried with remat; kept on that row
+                    continue
                 rows.append(row)
-                continue
-            step = state = None
-            try:
-                batch = (images, prompt, tokens, nrmse)
-                g, k = sz["groups"], sz["k"]
-                step, state, model, parts = bench_train.make_step(cfg, mode, parts=True)
-                if mode == "grouped" and not args.no_attribution:
-                    # Where the step's time goes: loss alone, loss + gradients (the rest is the
-                    # update), and the step's Linear matmuls timed alone at their shapes.
-                    row.update(bench_train.time_parts(parts, state, batch, sz["steps"]))
-                    gemms = bench_train.step_gemms(cfg, model, g, k, base["prefix_tokens"], base["suffix_tokens"],
-                                                   mode)
-                    row["gemm"] = bench_train.time_gemms(gemms, jnp.bfloat16 if gpu else jnp.float32)
-                if mode == "grouped" and cfg.attention != "einsum":
-                    # Same weights (same seed), the einsum attention: the loss must agree to bf16 rounding.
-                    ref = bench_train.make_step(dataclasses.replace(cfg, attention="einsum"), mode, parts=True)
-                    want, got = float(ref[3]["forward"](ref[1], *batch)), float(parts["forward"](state, *batch))
-                    row["attention_check"] = {"einsum_loss": want, "loss": got, "rel": abs(got - want) / abs(want)}
-                    ref = None
-                parts = model = None
-                dt, flops, loss = bench_train.time_step(step, state, batch, sz["steps"])
-                comps = g * k * (k - 1) // 2 if mode == "grouped" else g * k // 2
-                row.update(step_s=dt, comparisons=comps, comparisons_per_s=comps / dt, xla_flops=flops, loss=loss)
-            except Exception as e:  # noqa: BLE001 -- one OOM row must not end the others
-                if not is_oom(e):
-                    raise
-                row["error"] = "out of memory: " + str(e).splitlines()[0][:300]
-            finally:
-                step = state = model = parts = None
-                jax.clear_caches()
-            rows.append(row)
-            print(f"train {preset} r={rank} {mode}: {json.dumps({k: v for k, v in row.items() if k != 'config'})}",
-                  file=sys.stderr)
+                break
     return {"rows": rows}
+
+
+def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, gemm_dtype, prefix: int, suffix: int) -> dict:
+    """One train row's measurements: the step's time (and, with `attribute`, its parts and its
+    Linear matmuls timed alone); for a fused attention, the loss against einsum's on the same weights."""
+    from experiments import bench_train
+
+    out = {}
+    g, k = sz["groups"], sz["k"]
+    step, state, model, parts = bench_train.make_step(cfg, mode, parts=True)
+    if attribute:
+        # Where the step's time goes: loss alone, loss + gradients (the rest is the update), and
+        # the step's Linear matmuls timed alone at their shapes.
+        out.update(bench_train.time_parts(parts, state, batch, sz["steps"]))
+        out["gemm"] = bench_train.time_gemms(bench_train.step_gemms(cfg, model, g, k, prefix, suffix, mode), gemm_dtype)
+    if mode == "grouped" and cfg.attention != "einsum":
+        # Same weights (same seed), the einsum attention: the loss must agree to bf16 rounding.
+        ref = bench_train.make_step(dataclasses.replace(cfg, attention="einsum"), mode, parts=True)
+        want, got = float(ref[3]["forward"](ref[1], *batch)), float(parts["forward"](state, *batch))
+        out["attention_check"] = {"einsum_loss": want, "loss": got, "rel": abs(got - want) / abs(want)}
+        del ref
+    del parts, model
+    dt, flops, loss = bench_train.time_step(step, state, batch, sz["steps"])
+    comps = g * k * (k - 1) // 2 if mode == "grouped" else g * k // 2
+    out.update(step_s=dt, comparisons=comps, comparisons_per_s=comps / dt, xla_flops=flops, loss=loss)
+    return out
 
 
 def worker_sim(args, sz) -> dict:
@@ -661,6 +675,8 @@ def rows_train(jobs_out, peak) -> list[dict]:
                            + ("within tolerance)" if all(c["grad_check_passed"] for c in checked) else "**FAILED**)"))
                 shown.append(f"{impl} {_seconds(a['seconds'])}{verdict}")
             note += "; decoder attention alone, forward + backward over all layers: " + ", ".join(shown)
+        if r.get("no_remat_error"):
+            note += f"; without remat: {r['no_remat_error'][:120]}, so remat"
         if r.get("attention_check"):
             rel = r["attention_check"]["rel"]  # bf16 rounding moves a loss of ~0.7 by ~1e-3
             note += (f"; loss vs einsum attention on the same weights: rel. diff {rel:.1e}, "

@@ -87,3 +87,31 @@ def test_attention_alone_checks_each_implementation_against_einsum(monkeypatch):
     monkeypatch.setattr(bench_train, "autodiff_attention", lambda q, *a: wrong(q * 1.5, *a))  # a scale bug
     out = bench_train.time_attention(cfg, calls, ("einsum", "einsum-autodiff"), repeats=1)
     assert not any(c["grad_check_passed"] for c in out["einsum-autodiff"]["calls"].values())
+
+
+def test_train_rows_retry_with_remat_after_running_out_of_memory(monkeypatch):
+    """`--remat auto`: the grouped step runs without remat first and, only if that is out of
+    memory, again with it (the row keeps the first error); per-pair rows of small presets run as
+    they are, and any other error is not swallowed. The model work is stubbed: this is the policy."""
+    import argparse
+
+    from experiments import bench_suite
+
+    def fake_row(cfg, mode, *a, **kw):
+        if mode == "grouped" and not cfg.remat:
+            raise RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 94 GiB")
+        return {"step_s": 1.0}
+
+    monkeypatch.setattr(bench_suite, "_train_row", fake_row)
+    monkeypatch.setattr(bench_train, "time_attention", lambda *a, **kw: {"einsum": {"seconds": 0.0, "calls": {}}})
+    args = argparse.Namespace(worker="train", remat="auto", attention="einsum", byte_prompt=False, no_attribution=True)
+    sz = bench_suite.sizes(quick=True)
+    rows = bench_suite.worker_train(args, sz)["rows"]
+    assert [(r["mode"], r["config"]["remat"], "no_remat_error" in r, "error" in r) for r in rows] == \
+        [("grouped", True, True, False), ("per-pair", False, False, False)]
+    args.remat = "off"
+    rows = bench_suite.worker_train(args, sz)["rows"]
+    assert rows[0]["error"].startswith("out of memory") and not rows[0]["config"]["remat"]
+    monkeypatch.setattr(bench_suite, "_train_row", lambda *a, **kw: (_ for _ in ()).throw(ValueError("a bug")))
+    with pytest.raises(ValueError, match="a bug"):
+        bench_suite.worker_train(args, sz)
