@@ -319,6 +319,9 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, gemm_dtype, prefix
         # the step's Linear matmuls timed alone at their shapes.
         out.update(bench_train.time_parts(parts, state, batch, sz["steps"]))
         out["gemm"] = bench_train.time_gemms(bench_train.step_gemms(cfg, model, g, k, prefix, suffix, mode), gemm_dtype)
+        if mode == "grouped":  # what one joint pass per layer over prefix and candidate rows would run
+            out["gemm_merged"] = bench_train.time_gemms(
+                bench_train.step_gemms(cfg, model, g, k, prefix, suffix, mode, merged=True), gemm_dtype)
     if mode == "grouped" and cfg.attention != "einsum":
         # Same weights (same seed), the einsum attention: the loss must agree to bf16 rounding.
         ref = bench_train.make_step(dataclasses.replace(cfg, attention="einsum"), mode, parts=True)
@@ -664,6 +667,9 @@ def rows_train(jobs_out, peak) -> list[dict]:
                      f"({_si(gm['flops'] / gm['seconds'], 'FLOP/s')}), so MFU can be at most "
                      f"{100 * w['flops'] / gm['seconds'] / peak['bf16']:.0f}% with these shapes on this card"
                      if peak else "")
+            if r.get("gemm_merged") and peak:
+                note += (f" (each decoder Linear over prefix and candidate rows at once: "
+                         f"{_seconds(r['gemm_merged']['seconds'])})")
         if r.get("attention_alone"):
             shown = []
             for impl, a in r["attention_alone"].items():

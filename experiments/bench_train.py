@@ -125,16 +125,17 @@ def time_parts(parts: dict, state, args, steps: int) -> dict:
     return out
 
 
-def step_gemms(cfg, model, groups: int, k: int, prefix: int, suffix: int, mode: str) -> dict:
+def step_gemms(cfg, model, groups: int, k: int, prefix: int, suffix: int, mode: str, merged: bool = False) -> dict:
     """Every matrix product one training step runs, as {(M, K, N): count}: `model`'s Linear kernels
     and LoRA adapters, each at the rows that pass through it, in the forward pass, the input
     gradient (dX, [M, N] x [N, K]) and the weight gradient (dW, [K, M] x [M, N]) where the weight
     trains; remat adds a second forward of the rematerialized towers. Under LoRA the frozen ViT
     and projector need no backward at all (nothing before them trains). Attention's batched
-    products are left out (they are not Linear layers), and the last decoder layer is counted at
-    every row although the prefill skips its output (its q, o and MLP run on the suffix rows only:
-    about 1/L of the prefix's Linear work over-counted, L the number of layers);
-    `experiments/bench_suite.py` times these shapes alone for the step's matmul floor."""
+    products are left out (they are not Linear layers). In the grouped step the decoder's prefix
+    rows (G * prefix) and candidate rows (G * K * suffix) are separate products, as the model runs
+    them (prefill, then extend), and the prefill's last layer runs only its k and v projections;
+    `merged` counts each decoder Linear once over both row sets instead (what one joint pass per
+    layer would run). `experiments/bench_suite.py` times these shapes alone for the matmul floor."""
     from rmjax.models.lora import LoRALinear
 
     n_img = cfg.vit.num_patches + 1
@@ -143,6 +144,7 @@ def step_gemms(cfg, model, groups: int, k: int, prefix: int, suffix: int, mode: 
     else:  # per-pair: G*K full sequences, one image per pair
         images, dec_rows = groups * k // 2, groups * k * (prefix + suffix)
     lora = cfg.lora is not None
+    last = cfg.decoder.num_layers - 1
     out: dict = {}
 
     def add(m, kk, n, trains, needs_dx, recompute):
@@ -151,21 +153,35 @@ def step_gemms(cfg, model, groups: int, k: int, prefix: int, suffix: int, mode: 
             if times:
                 out[key] = out.get(key, 0) + times
 
+    def decoder_rows(path) -> list[int]:
+        """Rows of each product a decoder Linear at `path` (decoder, layers, i, attn|mlp, name) runs."""
+        if mode != "grouped":
+            return [dec_rows]
+        p, s = groups * prefix, groups * k * suffix
+        suffix_only = path[2] == last and path[4] not in ("k", "v")  # the prefill needs only the last k, v
+        if merged:
+            return [s if suffix_only else p + s]
+        return [s] if suffix_only else [p, s]
+
     for path, node in nnx.iter_graph(model):
         tower = path[0] if path else ""
-        rows = {"vit": images * n_img, "projector": images * cfg.vit.num_tokens, "decoder": dec_rows}.get(tower)
-        if rows is None:
+        if tower == "decoder" and isinstance(node, (LoRALinear, nnx.Linear)):  # a LoRA base: path (..., name, base)
+            row_sets = decoder_rows(path)
+        elif tower in ("vit", "projector"):
+            row_sets = [images * (n_img if tower == "vit" else cfg.vit.num_tokens)]
+        else:
             continue
         frozen_tower = lora and tower != "decoder"
         recompute = int(cfg.remat and tower != "projector" and not frozen_tower)
-        if isinstance(node, LoRALinear):
-            (d_in, r), d_out = node.lora_a.shape, node.lora_b.shape[1]
-            add(rows, d_in, r, True, True, recompute)
-            add(rows, r, d_out, True, True, recompute)
-        elif isinstance(node, nnx.Linear):
-            d_in, d_out = node.kernel.shape
-            trains = not (lora or frozen_tower)
-            add(rows, d_in, d_out, trains, not frozen_tower, recompute)
+        for rows in row_sets:
+            if isinstance(node, LoRALinear):
+                (d_in, r), d_out = node.lora_a.shape, node.lora_b.shape[1]
+                add(rows, d_in, r, True, True, recompute)
+                add(rows, r, d_out, True, True, recompute)
+            elif isinstance(node, nnx.Linear):
+                d_in, d_out = node.kernel.shape
+                trains = not (lora or frozen_tower)
+                add(rows, d_in, d_out, trains, not frozen_tower, recompute)
     return out
 
 

@@ -21,29 +21,36 @@ def gemms(**overrides):
 def test_full_fine_tuning_counts_forward_and_both_gradients():
     cfg, out = gemms()
     d, n_l = cfg.decoder, cfg.decoder.num_layers
-    m = G * T + G * K * S  # decoder rows: each prefix once, then every candidate's suffix
-    # q and o are 64 x 64 in `tiny`: forward [M,64]x[64,64] and dX [M,64]x[64,64] share a key.
+    p, s = G * T, G * K * S  # decoder rows: each prefix once (prefill), then every candidate's suffix (extend)
+    # q and o are 64 x 64 in `tiny`: forward [M,64]x[64,64] and dX [M,64]x[64,64] share a key. The
+    # prefill's last layer runs only k and v.
     assert d.width == d.num_heads * d.hd == 64
-    assert out[(m, 64, 64)] == n_l * 2 * 2
-    assert out[(64, m, 64)] == n_l * 2  # their weight gradients
+    assert out[(s, 64, 64)] == n_l * 2 * 2 and out[(p, 64, 64)] == (n_l - 1) * 2 * 2
+    assert out[(64, s, 64)] == n_l * 2 and out[(64, p, 64)] == (n_l - 1) * 2  # their weight gradients
     kv = d.num_kv_heads * d.hd
-    assert out[(m, 64, kv)] == n_l * 2 and out[(m, kv, 64)] == n_l * 2 and out[(64, m, kv)] == n_l * 2
+    for m in (p, s):  # k and v run at every layer on both row sets
+        assert out[(m, 64, kv)] == n_l * 2 and out[(m, kv, 64)] == n_l * 2 and out[(64, m, kv)] == n_l * 2
     # The ViT's rows: one image per group, CLS + patches.
     n_img = G * (cfg.vit.num_patches + 1)
     assert out[(64, n_img, 128)] == cfg.vit.num_used_layers  # fc1 weight gradient (64 -> 128)
+    # Merged (one product per Linear over both row sets): the same FLOPs, in fewer, larger products.
+    merged = bench_train.step_gemms(cfg, build_verifier(cfg, 0), G, K, T, S, "grouped", merged=True)
+    assert merged[(p + s, 64, kv)] == n_l * 2 and merged[(s, 64, 64)] == 2 * 2 and merged[(p + s, 64, 64)] == (n_l - 1) * 4
+    flops = lambda shapes: sum(2 * a * b * c * n for (a, b, c), n in shapes.items())  # noqa: E731
+    assert flops(merged) == flops(out)
 
 
 def test_remat_adds_one_forward_and_lora_freezes_the_towers():
     cfg, plain = gemms()
     _, remat = gemms(remat=True)
-    m = G * T + G * K * S
-    assert remat[(m, 64, 64)] == plain[(m, 64, 64)] + cfg.decoder.num_layers * 2
+    s = G * K * S
+    assert remat[(s, 64, 64)] == plain[(s, 64, 64)] + cfg.decoder.num_layers * 2
     _, lora = gemms(lora=LoRAConfig(rank=8, alpha=2.0))
     n_img = G * (cfg.vit.num_patches + 1)
     # Frozen ViT: forward only, no weight gradient; frozen decoder kernels: no weight gradient.
-    assert (64, n_img, 128) not in lora and (64, m, 64) not in lora
-    assert lora[(m, 64, 8)] >= cfg.decoder.num_layers  # adapters A: forward (and dX of B's input)
-    assert (64, m, 8) in lora and (8, m, 64) in lora  # adapter weight gradients
+    assert (64, n_img, 128) not in lora and (64, s, 64) not in lora
+    assert lora[(s, 64, 8)] >= cfg.decoder.num_layers  # adapters A: forward (and dX of B's input)
+    assert (64, s, 8) in lora and (8, s, 64) in lora  # adapter weight gradients
 
 
 @pytest.mark.parametrize("train", [False, True])
