@@ -244,6 +244,30 @@ def check_scoring(v_graphdef, v_state, image, prompt, tokens, dtype: str) -> dic
             "argmax_agrees": bool(np.argmax(shared) == np.argmax(separate)), "shared_rewards": shared.tolist()}
 
 
+def check_attention(v_cfg, v_state, image, prompt, tokens, fused_rewards, fp32_rewards=None,
+                    noise: float | None = None) -> dict:
+    """`fused_rewards` (the prefix-shared scores of `v_cfg`'s fused attention) against the same
+    weights through the einsum attention in the same dtype: in fp32 at most 10x `noise` (the
+    scoring check's noise floor), in a low precision at most 4x that dtype's own distance to the
+    fp32 scores `fp32_rewards`, each + 1e-4 max|reward|; with neither, 0.25 max|reward| (weak)."""
+    graphdef = nnx.split(abstract_verifier(dataclasses.replace(v_cfg, attention="einsum")))[0]
+    ref = np.asarray(_score_shared(graphdef, v_state, image, prompt, tokens), np.float64)[0]
+    fused = np.asarray(fused_rewards, np.float64)
+    diff, scale = float(np.abs(fused - ref).max()), float(np.abs(ref).max())
+    c = {"compared": f"{v_cfg.attention} vs einsum attention, {v_cfg.dtype}, same weights", "max_abs_diff": diff,
+         "argmax_agrees": bool(np.argmax(fused) == np.argmax(ref))}
+    if v_cfg.dtype == "float32" and noise is not None:
+        c.update(criterion=f"diff <= 10 * noise floor ({noise:.1e}) + 1e-4 * max|reward|",
+                 passed=bool(diff <= 10 * noise + 1e-4 * scale))
+    elif fp32_rewards is not None:
+        yard = float(np.abs(ref - np.asarray(fp32_rewards, np.float64)).max())
+        c.update(criterion=f"diff <= 4 * max|einsum {v_cfg.dtype} - float32| ({yard:.2e}) + 1e-4 * max|reward|",
+                 passed=bool(diff <= 4 * yard + 1e-4 * scale))
+    else:
+        c.update(criterion="weak, no float32 reference: diff <= 0.25 * max|reward|", passed=bool(diff <= 0.25 * scale))
+    return c
+
+
 def judge(c: dict, rounding: float | None) -> None:
     """Sets `c["criterion"]` and `c["passed"]`.
 
@@ -337,6 +361,10 @@ def markdown(result: dict) -> str:
         d = result["check"][f"{v['dtype']}_vs_float32"]
         lines.append(f"{v['dtype']} vs float32 scores of the same weights (information): max |diff| "
                      f"{d['max_abs_diff']:.2e}, argmax agrees {d['argmax_agrees']}")
+    if "attention_vs_einsum" in result["check"]:
+        a = result["check"]["attention_vs_einsum"]
+        lines.append(f"attention check ({a['compared']}): max |diff| {a['max_abs_diff']:.2e}, argmax agrees "
+                     f"{a['argmax_agrees']}; {a['criterion']}: " + ("PASS" if a["passed"] else "**FAIL**"))
     for c in result["check"]["runs"]:
         if "error" in c:
             lines.append(f"scoring check {c['dtype']}: not run ({c['error']}) **FAIL**")
@@ -485,6 +513,16 @@ def main(argv=None) -> int:
             judge(c, rounding)
         print("check: " + json.dumps({k: v for k, v in c.items() if k != "shared_rewards"}), file=sys.stderr)
     result["check"]["passed"] = all(c.get("passed", False) for c in checks)
+    if attention != "einsum" and "shared_rewards" in checks[-1]:
+        # The check above compares the fused path with itself (shared vs full sequences), and the
+        # fp32 yardstick against it would pass a wrong fused attention. So: the same weights
+        # through the einsum attention in the same dtype, held to what that dtype already costs.
+        c = check_attention(v_cfg, v_state, v_image_dev, prompt_dev, check_tokens, checks[-1]["shared_rewards"],
+                            fp32_rewards=checks[0].get("shared_rewards") if len(checks) == 2 else None,
+                            noise=checks[-1].get("noise_full_batch_vs_separate"))
+        result["check"]["attention_vs_einsum"] = c
+        result["check"]["passed"] = result["check"]["passed"] and c["passed"]
+        print("check: " + json.dumps(c), file=sys.stderr)
     save()
 
     key = jax.random.key(args.seed)

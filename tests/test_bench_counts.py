@@ -122,3 +122,25 @@ def test_train_rows_retry_with_remat_after_running_out_of_memory(monkeypatch):
     monkeypatch.setattr(bench_suite, "_train_row", lambda *a, **kw: (_ for _ in ()).throw(ValueError("a bug")))
     with pytest.raises(ValueError, match="a bug"):
         bench_suite.worker_train(args, sz)
+
+
+def test_scoring_attention_check_catches_a_wrong_fused_attention(monkeypatch):
+    """bench_latency's check of a fused attention (`--attention cudnn` on a GPU; "xla", the same
+    code, here) against the einsum attention on the same weights passes the real one and fails one
+    with a planted scale bug, which its shared-vs-full-sequence check alone would not see."""
+    import numpy as np
+
+    from experiments import bench_latency
+    from rmjax.models import decoder
+
+    cfg = verifier_preset("tiny", attention="xla")
+    graphdef, state = bench_latency.init_verifier(cfg, 0, jax.devices()[0])
+    images, prompt, tokens, _ = bench_train.inputs(cfg, 1, K)
+    fused = np.asarray(bench_latency._score_shared(graphdef, state, images, prompt, tokens))[0]
+    assert bench_latency.check_attention(cfg, state, images, prompt, tokens, fused, noise=1e-7)["passed"]
+    right = decoder._fused_attention
+    monkeypatch.setattr(decoder, "_fused_attention", lambda q, *a, **kw: right(q * 3.0, *a, **kw))
+    jax.clear_caches()
+    wrong = np.asarray(bench_latency._score_shared(graphdef, state, images, prompt, tokens))[0]
+    assert not bench_latency.check_attention(cfg, state, images, prompt, tokens, wrong, noise=1e-7)["passed"]
+    jax.clear_caches()
