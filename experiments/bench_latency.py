@@ -251,7 +251,8 @@ def check_attention(v_cfg, v_state, image, prompt, tokens, fused_rewards, fp32_r
     scoring check's noise floor), in a low precision at most 4x that dtype's own distance to the
     fp32 scores `fp32_rewards`, each + 1e-4 max|reward|; with neither, 0.25 max|reward| (weak)."""
     graphdef = nnx.split(abstract_verifier(dataclasses.replace(v_cfg, attention="einsum")))[0]
-    ref = np.asarray(_score_shared(graphdef, v_state, image, prompt, tokens), np.float64)[0]
+    with jax.default_matmul_precision("highest" if v_cfg.dtype == "float32" else None):  # as check_scoring
+        ref = np.asarray(_score_shared(graphdef, v_state, image, prompt, tokens), np.float64)[0]
     fused = np.asarray(fused_rewards, np.float64)
     diff, scale = float(np.abs(fused - ref).max()), float(np.abs(ref).max())
     c = {"compared": f"{v_cfg.attention} vs einsum attention, {v_cfg.dtype}, same weights", "max_abs_diff": diff,
@@ -404,7 +405,7 @@ def main(argv=None) -> int:
                    help="in a bf16 run, skip the strict check on an fp32 copy of the verifier")
     p.add_argument("--attention", default="einsum", choices=("einsum", "xla", "cudnn"),
                    help="the verifier decoder's attention (cudnn: fused flash attention, bf16 on NVIDIA GPUs; "
-                        "the scoring check then holds it to the fp32 einsum model's scores)")
+                        "a fused one is also checked against the einsum attention on the same weights)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_latency_<device>.json)")
     args = p.parse_args(argv)
