@@ -1,7 +1,7 @@
 """Every benchmark of the earlier issues in one command, on whatever accelerator `jax.devices()` finds,
 each beside the floor its FLOPs and bytes allow and a peer timed in the same run.
 
-    python experiments/bench_suite.py [--quick] [--only score,train,sim,scaling,prefs] [--out DIR]
+    python experiments/bench_suite.py [--quick] [--only score,train,train_lora,sim,scaling,prefs,latency] [--out DIR]
         [--timeout SECONDS] [--budget SECONDS] [--byte-prompt] [--no-fp32-check] [--peak h100|h200] [--rebuild]
         [--attention einsum|xla|cudnn] [--remat auto|on|off] [--groups G] [--no-attribution]
 
@@ -15,7 +15,7 @@ with --only; each call merges its paths into DIR/bench.json (bring DIR back betw
     python experiments/bench_suite.py --out experiments/results/suite_h100 --only score --budget 560
     python experiments/bench_suite.py --out experiments/results/suite_h100 --only train --budget 560
     python experiments/bench_suite.py --out experiments/results/suite_h100 --only train_lora --budget 560
-    python experiments/bench_suite.py --out experiments/results/suite_h100 --only sim,prefs,scaling --budget 560
+    python experiments/bench_suite.py --out experiments/results/suite_h100 --only sim,prefs,scaling,latency --budget 560
 
 Re-make the table from stored results (e.g. after changing a floor), running nothing:
 
@@ -33,11 +33,14 @@ Paths, and which existing benchmark each runs (nothing is re-implemented here):
 - train, train_lora: verifier training step, 1b (full fine-tuning) and llava-7b + LoRA r=512,
            grouped vs per-pair at K = 8, G = 8: `bench_train.inputs/make_step/time_step`; peer
            `bench_peers.py train` (per-pair, AdamW, backward); two paths so each fits one call;
-- sim:     MJX physics steps/s and 64x64 frames/s at 4,096 envs: `bench_sim.bench_mjx`; peer CPU
-           MuJoCo on the same scene (`bench_peers.py sim` = `bench_sim.bench_cpu_mujoco`);
+- sim:     MJX physics steps/s and 64x64 frames/s at 4,096 and 16,384 envs: `bench_sim.bench_mjx`;
+           peer CPU MuJoCo on the same scene (`bench_peers.py sim` = `bench_sim.bench_cpu_mujoco`);
 - scaling: the scaling-law sweep at paper scale (1,000 tuples x 10,000 samples x the random,
            policy and Gaussian samplers), wall time of `scaling_law.run_sweep` on in-memory
            synthetic tuples with a random-weight `small` policy (no RLDS, so no TensorFlow);
+- latency: the rest of issue 6's Appendix-G table, llava-7b + a `small` policy: policy sampling at
+           batch 1-128 and the whole RoboMonkey step (N̂ = 5 -> K̂ = 16, host in, action out), Hz:
+           `bench_latency.py --parts policy,robomonkey` (no target; the paper's figures beside);
 - prefs:   preference generation on the device (`bench_prefs.device_throughput`: sample N = 64,
            k-means to K = 8) with a random-weight `small` policy, comparisons/s -> hours for 20M.
 
@@ -81,7 +84,7 @@ import traceback
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 HERE = os.path.join(ROOT, "experiments")
-PATHS = ("score", "train", "train_lora", "sim", "scaling", "prefs")
+PATHS = ("score", "train", "train_lora", "sim", "scaling", "prefs", "latency")
 
 # Vendor figures (dense, no sparsity). fp32 = non-tensor-core FMA throughput.
 PEAKS = {
@@ -114,14 +117,15 @@ def _sizes(quick: bool) -> dict:
     if quick:
         return {"verifier": "tiny", "policy": "tiny", "score_batches": "16,128", "repeats": 3,
                 "train": {"preset": "tiny", "lora_rank": 0}, "train_lora": {"preset": "tiny", "lora_rank": 8},
-                "groups": 2, "k": 8, "steps": 2, "sim_batch": 16, "sim_seconds": 1.0, "cpu_envs": 4,
+                "groups": 2, "k": 8, "steps": 2, "sim_batches": [16], "sim_seconds": 1.0, "cpu_envs": 4,
                 "tuples": 20, "samples": 256, "chunk": 128, "sweep_batch": 10, "bootstrap": 100,
-                "prefs_n": 16, "prefs_k": 8, "prefs_batch": 16, "prefs_iters": 3}
+                "prefs_n": 16, "prefs_k": 8, "prefs_batch": 16, "prefs_iters": 3, "latency_batches": "1,16"}
     return {"verifier": "llava-7b", "policy": "small", "score_batches": "16,128", "repeats": 10,
             "train": {"preset": "1b", "lora_rank": 0}, "train_lora": {"preset": "llava-7b", "lora_rank": 512},
-            "groups": 8, "k": 8, "steps": 3, "sim_batch": 4096, "sim_seconds": 3.0, "cpu_envs": 16,
+            "groups": 8, "k": 8, "steps": 3, "sim_batches": [4096, 16384], "sim_seconds": 3.0, "cpu_envs": 16,
             "tuples": 1000, "samples": 10000, "chunk": 1000, "sweep_batch": 50, "bootstrap": 1000,
-            "prefs_n": 64, "prefs_k": 8, "prefs_batch": 1024, "prefs_iters": 10}
+            "prefs_n": 64, "prefs_k": 8, "prefs_batch": 1024, "prefs_iters": 10,
+            "latency_batches": "1,2,4,8,16,32,64,128"}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -344,18 +348,27 @@ def worker_sim(args, sz) -> dict:
     from sim_mjx import scene
     from sim_mjx.env import make_env
 
-    b = sz["sim_batch"]
-    rows = bench_mjx(args.task, [b], sz["sim_seconds"], 64)
-    # Floors: one physics step (mjx.step over the batch) and one render, costed by XLA.
     env = make_env(args.task)
-    data = jax.jit(env.reset, static_argnums=1)(jax.random.key(0), b).data
-    physics = compiled_cost(jax.jit(jax.vmap(lambda d: mjx.step(env.model, d))), data)
     spec = render_lib.make_spec(env.mj_model, scene.CAMERA_NAME, 64, 64)
     cam = lambda x: x[:, spec.camera]  # noqa: E731
     draw = jax.jit(lambda gp, gm, cp, cm: render_lib.render(spec, gp, gm, cp, cm))
-    frames = compiled_cost(draw, data.geom_xpos, data.geom_xmat, cam(data.cam_xpos), cam(data.cam_xmat))
-    return {"mjx": rows, "batch": b, "substeps": rows[0]["substeps"], "physics_step_cost": physics,
-            "render_cost": frames}
+    runs = []
+    for b in sz["sim_batches"]:  # each alone, so an out-of-memory at the largest keeps the others
+        try:
+            rows = bench_mjx(args.task, [b], sz["sim_seconds"], 64)
+            # Floors: one physics step (mjx.step over the batch) and one render, costed by XLA.
+            data = jax.jit(env.reset, static_argnums=1)(jax.random.key(0), b).data
+            physics = compiled_cost(jax.jit(jax.vmap(lambda d: mjx.step(env.model, d))), data)
+            frames = compiled_cost(draw, data.geom_xpos, data.geom_xmat, cam(data.cam_xpos), cam(data.cam_xmat))
+            runs.append({"mjx": rows, "batch": b, "substeps": rows[0]["substeps"], "physics_step_cost": physics,
+                         "render_cost": frames})
+        except Exception as e:  # noqa: BLE001
+            if not is_oom(e):
+                raise
+            runs.append({"batch": b, "error": "out of memory: " + str(e).splitlines()[0][:300]})
+        finally:
+            jax.clear_caches()
+    return {"runs": runs}
 
 
 def _random_policy(preset: str, stats):
@@ -521,6 +534,12 @@ def jobs(path: str, args, sz: dict, raw: str) -> list[tuple[str, list[str]]]:
                 ("peer_forward", [py, os.path.join(HERE, "bench_peers.py"), "forward", "--preset", sz["verifier"],
                                   "--candidates", sz["score_batches"], "--repeats", str(max(2, sz["repeats"] // 2)),
                                   "--out", os.path.join(raw, "peer_forward.json"), *lengths])]
+    if path == "latency":  # issue 6's Appendix-G table: policy sampling by batch, the whole RoboMonkey step
+        return [("latency", [py, os.path.join(HERE, "bench_latency.py"), "--verifier-preset", sz["verifier"],
+                             "--policy-preset", sz["policy"], "--parts", "policy,robomonkey",
+                             "--batches", sz["latency_batches"], "--repeats", str(sz["repeats"]),
+                             "--out", os.path.join(raw, "latency.json"), *lengths, "--attention", args.attention,
+                             "--no-fp32-check"])]  # the score path holds the verifier to fp32
     if path in ("train", "train_lora"):
         out = [(path, me + ["--worker", path])]
         for spec in [sz[path]]:
@@ -706,22 +725,55 @@ def rows_sim(jobs_out, peak) -> list[dict]:
     res = jobs_out["sim"].get("result")
     if not res:
         raise RuntimeError(jobs_out["sim"].get("error", "no result"))
-    r, b, sub = res["mjx"][0], res["batch"], res["substeps"]
     peer = jobs_out["peer_sim"].get("result") or {}
-    fmt_p = lambda s: f"{b / s:,.0f} physics steps/s"  # noqa: E731  (s = seconds per physics step of the batch)
-    fmt_f = lambda s: f"{b / s:,.0f} frames/s"  # noqa: E731
-    phys_s = b / r["physics_steps_per_s"]
-    peer_s = b / peer["physics_steps_per_s"] if peer.get("physics_steps_per_s") else None
-    c = res["physics_step_cost"]
-    return [_row("sim", f"MJX physics, {b} envs ({sub} substeps per control step)", fmt_p(phys_s), phys_s,
-                 _cost_floor(c, peak, "fp32"), fmt_p, TARGETS["physics"],
-                 peer=(f"{peer['physics_steps_per_s']:,.0f} physics steps/s (CPU MuJoCo, {peer['envs']} envs, 1 core)"
-                       if peer_s else peer.get("error", "missing")), peer_s=peer_s,
-                 note=f"XLA: {_si(c['flops'], 'FLOP')}, {_si(c['arg_bytes'] + c['out_bytes'], 'B')} in+out "
-                      f"per physics step of the batch"),
-            _row("sim", f"64x64 frames, {b} envs (JAX ray-caster)", fmt_f(b / r["frames_per_s"]), b / r["frames_per_s"],
-                 _cost_floor(res["render_cost"], peak, "fp32"), fmt_f, TARGETS["frames"], peer="not timed",
-                 note=f"XLA: {_si(res['render_cost']['flops'], 'FLOP')} per batch")]
+    out = []
+    for run in res["runs"]:
+        b = run["batch"]
+        fmt_p = lambda s, b=b: f"{b / s:,.0f} physics steps/s"  # noqa: E731  (s = seconds per physics step of the batch)
+        fmt_f = lambda s, b=b: f"{b / s:,.0f} frames/s"  # noqa: E731
+        if "error" in run:
+            out.append(_row("sim", f"MJX physics and 64x64 frames, {b} envs", run["error"], None, None, fmt_p,
+                            TARGETS["physics"]))
+            continue
+        r, sub, c = run["mjx"][0], run["substeps"], run["physics_step_cost"]
+        phys_s = b / r["physics_steps_per_s"]
+        peer_s = b / peer["physics_steps_per_s"] if peer.get("physics_steps_per_s") else None
+        out += [_row("sim", f"MJX physics, {b} envs ({sub} substeps per control step)", fmt_p(phys_s), phys_s,
+                     _cost_floor(c, peak, "fp32"), fmt_p, TARGETS["physics"],
+                     peer=(f"{peer['physics_steps_per_s']:,.0f} physics steps/s (CPU MuJoCo, {peer['envs']} envs, "
+                           f"1 core)" if peer_s else peer.get("error", "missing")), peer_s=peer_s,
+                     note=f"XLA: {_si(c['flops'], 'FLOP')}, {_si(c['arg_bytes'] + c['out_bytes'], 'B')} in+out "
+                          f"per physics step of the batch"),
+                _row("sim", f"64x64 frames, {b} envs (JAX ray-caster)", fmt_f(b / r["frames_per_s"]),
+                     b / r["frames_per_s"], _cost_floor(run["render_cost"], peak, "fp32"), fmt_f, TARGETS["frames"],
+                     peer="not timed", note=f"XLA: {_si(run['render_cost']['flops'], 'FLOP')} per batch")]
+    return out
+
+
+def rows_latency(jobs_out, peak) -> list[dict]:
+    res = jobs_out["latency"].get("result")
+    if not res:
+        raise RuntimeError(jobs_out["latency"].get("error", "no result"))
+    v, p = res["verifier"], res["policy"]
+    policy = {r["batch"]: r for r in res["rows"] if r["part"] == "policy" and "error" not in r}
+    step = next((r for r in res["rows"] if r["part"] == "robomonkey"), {})
+    by_batch = ", ".join(f"{b}: {r['median_ms']:.2f} ms" for b, r in sorted(policy.items()))
+    out = []
+    if policy:
+        b = 16 if 16 in policy else max(policy)
+        r = policy[b]
+        out.append(_row("latency", f"policy sampling, {b} actions for one observation (`{p['preset']}`, random weights)",
+                        _seconds(r["median_ms"] / 1e3), r["median_ms"] / 1e3, None, _seconds,
+                        "none set (paper: OpenVLA + SGLang, 16 samples in 0.72 s)", peer="none",
+                        note=f"median of {res['args']['repeats']} calls; every batch: {by_batch}"))
+    ms = step.get("median_ms")
+    out.append(_row("latency", f"RoboMonkey step, N̂={step.get('num_samples')} -> K̂={step.get('num_candidates')} "
+                    f"(policy `{p['preset']}` + verifier `{v['preset']}`, {v['dtype']}, host image in, action out)",
+                    f"{ms:.1f} ms = {1e3 / ms:.1f} Hz" if ms else step.get("error", "missing"),
+                    ms / 1e3 if ms else None, None, lambda s: f"{1e3 * s:.1f} ms",
+                    "none set (paper: ~650 ms, 1.5 Hz, 16 candidates)", peer="none",
+                    note=f"verifier prefix {v['prefix_tokens']} + suffix 7 + {v['suffix_text_tokens']} tokens"))
+    return out
 
 
 def rows_scaling(jobs_out, peak) -> list[dict]:
@@ -760,7 +812,7 @@ def rows_prefs(jobs_out, peak) -> list[dict]:
 
 
 ROWS = {"score": rows_score, "train": rows_train, "train_lora": rows_train, "sim": rows_sim, "scaling": rows_scaling,
-        "prefs": rows_prefs}
+        "prefs": rows_prefs, "latency": rows_latency}
 
 
 def markdown(bench: dict) -> str:
