@@ -194,7 +194,8 @@ def style_axes(ax, xlabel: str, ylabel: str, *, logy: bool = True, title: str | 
     if title:
         ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
 
 
 def save_figure(fig, path: str, dpi: int = 130) -> None:

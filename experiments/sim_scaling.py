@@ -72,11 +72,9 @@ def plot(payload: dict, path: str) -> None:
     lo, hi = np.array(payload["wilson_95"]).T
     fig, (left, right) = plt.subplots(1, 2, figsize=(10.0, 4.0))
     left.errorbar(ks, rate, yerr=[rate - lo, hi - rate], fmt="o-", capsize=3)
-    left.set_xscale("log", base=2)
     left.set_ylim(0, 1)
-    left.set_xlabel("candidates K̂")
-    left.set_ylabel("success rate (95% Wilson)")
-    left.set_title(f"{payload['task']}: {payload['selector']}")
+    style_axes(left, "candidates K̂", "success rate (95% Wilson)", logy=False, xticks=ks,
+               title=f"{payload['task']}: {payload['selector']}")
     failure = 1.0 - rate
     shown = failure > 0
     right.plot(ks[shown], failure[shown], "o", label="failure rate")
