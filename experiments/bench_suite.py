@@ -261,7 +261,7 @@ def worker_train(args, sz) -> dict:
             prompt = shorten_prompt(prompt, LLAMA_TEXT_TOKENS, LLAMA_SUFFIX_TOKENS)
         abstract = abstract_verifier(cfg)
         prefix, suffix = bench_train.row_tokens(cfg, prompt)
-        base = {"preset": preset, "lora_rank": rank, "config": cfg.to_dict(), "groups": sz["groups"], "k": sz["k"],
+        base = {"preset": preset, "lora_rank": rank, "groups": sz["groups"], "k": sz["k"],  # + each row's config
                 "params": count_params(abstract), "trainable": count_params(abstract, trainable_filter(cfg.lora)),
                 "prefix_tokens": prefix, "suffix_tokens": suffix}
         # The decoder's attention alone at the grouped step's shapes, forward + backward, for every
