@@ -78,6 +78,7 @@ import os
 import platform
 import subprocess
 import sys
+import tarfile
 import time
 import traceback
 
@@ -557,19 +558,31 @@ def jobs(path: str, args, sz: dict, raw: str) -> list[tuple[str, list[str]]]:
     return [(path, me + ["--worker", path])]
 
 
-def run_job(name: str, cmd: list[str], out: str, timeout: float | None) -> dict:
-    """Run one benchmark; returns {"rc", "seconds", "error"?, "result"?} (the result read back from raw/NAME.json)."""
+def run_job(name: str, cmd: list[str], out: str, timeout: float | None, tick=None, every: float = 30.0) -> dict:
+    """Run one benchmark; returns {"rc", "seconds", "error"?, "result"?} (the result read back from raw/NAME.json).
+
+    `tick()`, if given, is called every `every` seconds while it runs (the suite packs OUT then, so a
+    call cut off mid-benchmark still brings back the log so far)."""
     log = os.path.join(out, "logs", f"{name}.log")
     t0 = time.perf_counter()
     status = {"command": " ".join(cmd)}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    try:
-        with open(log, "w") as f:
-            proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=env, timeout=timeout)
-        status["rc"] = proc.returncode
-    except subprocess.TimeoutExpired:
-        status["rc"] = None
-        status["error"] = f"timed out after {timeout:.0f} s"
+    with open(log, "w") as f:
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
+        while True:
+            left = None if timeout is None else timeout - (time.perf_counter() - t0)
+            try:
+                status["rc"] = proc.wait(timeout=every if left is None else max(0.0, min(every, left)))
+                break
+            except subprocess.TimeoutExpired:
+                if left is not None and left <= every:
+                    proc.kill()
+                    proc.wait()
+                    status["rc"] = None
+                    status["error"] = f"timed out after {timeout:.0f} s"
+                    break
+                if tick is not None:
+                    tick()
     status["seconds"] = round(time.perf_counter() - t0, 1)
     path = os.path.join(out, "raw", f"{name}.json")
     if os.path.exists(path) and os.path.getmtime(path) >= time.time() - status["seconds"] - 1:
@@ -830,6 +843,9 @@ def markdown(bench: dict) -> str:
         if "error" in p:
             lines.append(f"| {path} | **failed** | {p['error'][:200]} | | | | | |")
             continue
+        if "rows" not in p:  # cut off before its rows (a rerun with --rebuild makes them from its jobs)
+            lines.append(f"| {path} | **incomplete** | jobs done: {', '.join(p['jobs']) or 'none'} | | | | | |")
+            continue
         for r in p["rows"]:
             ratio = f"{r['ratio']:.1f}x" if r.get("ratio") else "n/a"
             x = r.get("rmjax_over_peer")
@@ -848,6 +864,14 @@ def markdown(bench: dict) -> str:
     lines += ["", "floor = max(FLOPs / peak, bytes / HBM bandwidth) (see experiments/bench_suite.py); "
               "measured/floor >= 1. 'rmjax vs peer' = peer time / rmjax time for the same work."]
     return "\n".join(lines) + "\n"
+
+
+def pack(folder: str, dest: str) -> None:
+    """Write `folder` as a gzipped tarball at `dest` (its top entry the folder's name), atomically."""
+    tmp = dest + ".tmp"
+    with tarfile.open(tmp, "w:gz") as tar:
+        tar.add(folder, arcname=os.path.basename(os.path.normpath(folder)))
+    os.replace(tmp, dest)
 
 
 def main(argv=None) -> int:
@@ -876,6 +900,9 @@ def main(argv=None) -> int:
                    help="skip bench_latency's strict fp32 scoring check (saves a 7B fp32 build and compile)")
     p.add_argument("--peak", choices=sorted(PEAKS), default=None,
                    help="use this device's peaks for the floors (default: from jax.devices(); a CPU has none)")
+    p.add_argument("--pack", default=None, metavar="TGZ",
+                   help="after every path, also pack OUT into this .tgz (written to a temporary name, then renamed): "
+                        "a call cut off by its time limit still brings back the paths already run")
     p.add_argument("--rebuild", action="store_true",
                    help="run nothing: recompute rows and the table from the results stored in OUT/bench.json")
     p.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
@@ -901,6 +928,8 @@ def main(argv=None) -> int:
             json.dump(bench, f, indent=2)
         with open(os.path.join(args.out, "bench.md"), "w") as f:
             f.write(markdown(bench))
+        if args.pack:
+            pack(args.out, args.pack)
 
     if args.rebuild:
         peak = PEAKS[args.peak] if args.peak else device_peak(bench.get("device", {}))
@@ -929,6 +958,7 @@ def main(argv=None) -> int:
     deadline = time.perf_counter() + args.budget if args.budget else None
     for path in only:
         entry = {"jobs": {}}
+        bench["paths"][path] = entry  # saved after every job: rows come when the path is done
         t0 = time.perf_counter()
         try:
             for name, cmd in jobs(path, args, sz, raw):
@@ -939,7 +969,8 @@ def main(argv=None) -> int:
                     if timeout <= 0:
                         entry["jobs"][name] = {"command": " ".join(cmd), "error": "skipped: --budget spent"}
                         continue
-                entry["jobs"][name] = run_job(name, cmd, args.out, timeout)
+                entry["jobs"][name] = run_job(name, cmd, args.out, timeout, tick=save if args.pack else None)
+                save()
             entry["rows"] = ROWS[path]({n: j for n, j in entry["jobs"].items()}, peak)
         except Exception as e:  # noqa: BLE001 -- recorded, and the next path runs
             entry["error"] = f"{type(e).__name__}: {e}"

@@ -144,3 +144,32 @@ def test_scoring_attention_check_catches_a_wrong_fused_attention(monkeypatch):
     wrong = np.asarray(bench_latency._score_shared(graphdef, state, images, prompt, tokens))[0]
     assert not bench_latency.check_attention(cfg, state, images, prompt, tokens, wrong, noise=1e-7)["passed"]
     jax.clear_caches()
+
+
+def test_suite_packs_what_ran_before_a_cut_off(tmp_path):
+    """A device call can be cut off mid-benchmark: the suite's packed folder must already hold the log
+    so far, and a benchmark past its time is killed and recorded, not waited for."""
+    import sys
+    import tarfile
+
+    from experiments.bench_suite import pack, run_job
+
+    out = tmp_path / "suite_x"
+    (out / "logs").mkdir(parents=True)
+    (out / "raw").mkdir()
+    dest = str(tmp_path / "suite.tgz")
+    ticks = []
+
+    def tick():
+        ticks.append(1)
+        pack(str(out), dest)
+
+    cmd = [sys.executable, "-c", "import time; print('stage one done', flush=True); time.sleep(30)"]
+    status = run_job("slow", cmd, str(out), timeout=1.5, tick=tick, every=0.5)
+    assert status["rc"] is None and status["error"].startswith("timed out") and status["seconds"] < 10
+    assert ticks, "no tick while the benchmark ran"
+    with tarfile.open(dest) as tar:
+        log = tar.extractfile("suite_x/logs/slow.log").read().decode()
+    assert "stage one done" in log
+    ok = run_job("fast", [sys.executable, "-c", "print('x')"], str(out), timeout=10, every=0.5)
+    assert ok["rc"] == 0 and "no result" in ok["error"]  # ran, but wrote no raw/fast.json
