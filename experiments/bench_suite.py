@@ -46,7 +46,10 @@ Paths, and which existing benchmark each runs (nothing is re-implemented here):
 
 Every benchmark runs in its own subprocess (JAX and PyTorch each reserve the GPU's memory, and an
 out-of-memory or a crash then ends only that process); each path is also wrapped in try/except
-here, so a failure is recorded in bench.json with its error and the suite goes on.
+here, so a failure is recorded in bench.json with its error and the suite goes on. A worker
+writes the rows it has finished as it goes (marked partial), and bench.json is saved after every
+benchmark, so one killed at its time limit still leaves its finished rows in the table; with
+--pack TGZ the folder is also packed after every benchmark and every 30 s (device calls).
 
 Floors. floor = max(FLOPs / peak FLOP/s, bytes / peak bandwidth): the least time the work can
 take on this device; ratio = measured time / floor (>= 1; 1 would be the roofline). Peaks: H100
@@ -94,10 +97,11 @@ PEAKS = {
 }
 # Targets of the earlier issues (BENCHMARKS.md), with the paper's figure where there is one.
 TARGETS = {
-    "score16": "<= 40 ms (paper 350 ms)", "score128": ">= 1,000 actions/s (paper 51/s)",
-    "train_mfu": "MFU >= 45%", "train_ratio": "grouped >= 10x per-pair",
+    "score16": "<= 40 ms (paper 350 ms); >= 3x the peer", "score128": ">= 1,000 actions/s (paper 51/s); >= 3x the peer",
+    "train_mfu": "MFU >= 45%; >= 2x the peer per comparison", "train_ratio": "grouped >= 10x per-pair",
     "physics": ">= 1M physics steps/s at 4,096+ envs", "frames": ">= 100k frames/s",
-    "scaling": "none set", "prefs": "20M comparisons <= 1 h (>= 5,556/s)",
+    "scaling": "<= 60 s at 1,000 tuples x 10,000 samples x 3 samplers",
+    "prefs": "20M comparisons <= 1 h (>= 5,556/s)",
 }
 
 
@@ -235,9 +239,9 @@ def is_oom(err: BaseException) -> bool:
     return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
 
 
-def worker_train(args, sz) -> dict:
+def worker_train(args, sz, emit) -> dict:
     """bench_train's grouped and per-pair steps for the path's preset (`sz["train"]` or `sz["train_lora"]`),
-    with this suite's dtypes, remat and prompt lengths."""
+    with this suite's dtypes, remat and prompt lengths; `emit`s the rows so far after each."""
     import jax
     import jax.numpy as jnp
 
@@ -291,6 +295,7 @@ def worker_train(args, sz) -> dict:
                 if refused:  # the model would fail the same way, after minutes of compiling
                     row["error"] = f"{cfg.attention} attention refused at the grouped shapes: {refused}"
                     rows.append(row)
+                    emit({"rows": rows})
                     break
                 try:
                     row.update(_train_row(cfg, mode, batch, sz, attribute=mode == "grouped" and not args.no_attribution,
@@ -307,6 +312,7 @@ def worker_train(args, sz) -> dict:
                     no_remat_error = row["error"]  # retried with remat; kept on that row
                     continue
                 rows.append(row)
+                emit({"rows": rows})
                 break
     return {"rows": rows}
 
@@ -340,7 +346,7 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, gemm_dtype, prefix
     return out
 
 
-def worker_sim(args, sz) -> dict:
+def worker_sim(args, sz, emit) -> dict:
     import jax
     from mujoco import mjx
 
@@ -369,6 +375,7 @@ def worker_sim(args, sz) -> dict:
             runs.append({"batch": b, "error": "out of memory: " + str(e).splitlines()[0][:300]})
         finally:
             jax.clear_caches()
+        emit({"runs": runs})
     return {"runs": runs}
 
 
@@ -378,7 +385,7 @@ def _random_policy(preset: str, stats):
     return policy_lib.BasePolicySampler.from_model(policy_lib.build(policy_lib.preset(preset), 0), stats)
 
 
-def worker_prefs(args, sz) -> dict:
+def worker_prefs(args, sz, emit) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -416,6 +423,7 @@ def worker_prefs(args, sz) -> dict:
                 raise
             row["error"] = "out of memory: " + str(e).splitlines()[0][:300]
         out["rows"].append(row)
+        emit(out)
         print(f"prefs {name}: {row}", file=sys.stderr)
     return out
 
@@ -430,7 +438,7 @@ class _Tuple:
     instruction: str
 
 
-def worker_scaling(args, sz) -> dict:
+def worker_scaling(args, sz, emit) -> dict:  # one measurement: nothing to emit early
     import io
 
     import jax
@@ -491,10 +499,18 @@ def run_worker(args) -> int:
 
     compile_cache.enable()
     sz = sizes(args.quick, args.groups)
-    result = WORKERS[args.worker](args, sz)
-    result["device"] = probe_device_inline()
-    with open(os.path.join(args.out, "raw", f"{args.worker}.json"), "w") as f:
-        json.dump(result, f, indent=2)
+    path = os.path.join(args.out, "raw", f"{args.worker}.json")
+    device = probe_device_inline()
+
+    def write(result: dict) -> None:  # temporary name, then rename: never a half-written file
+        with open(path + ".tmp", "w") as f:
+            json.dump({**result, "device": device}, f, indent=2)
+        os.replace(path + ".tmp", path)
+
+    # What is done so far, marked partial, so a worker killed at its time limit still leaves its
+    # finished rows (the suite reads them back and builds the table from them).
+    result = WORKERS[args.worker](args, sz, lambda res: write({**res, "partial": True}))
+    write(result)
     return 0
 
 

@@ -113,15 +113,17 @@ def test_train_rows_retry_with_remat_after_running_out_of_memory(monkeypatch):
     monkeypatch.setattr(bench_train, "time_attention", lambda *a, **kw: {"einsum": {"seconds": 0.0, "calls": {}}})
     args = argparse.Namespace(worker="train", remat="auto", attention="einsum", byte_prompt=False, no_attribution=True)
     sz = bench_suite.sizes(quick=True)
-    rows = bench_suite.worker_train(args, sz)["rows"]
+    emitted = []
+    rows = bench_suite.worker_train(args, sz, lambda res: emitted.append(len(res["rows"])))["rows"]
     assert [(r["mode"], r["config"]["remat"], "no_remat_error" in r, "error" in r) for r in rows] == \
         [("grouped", True, True, False), ("per-pair", False, False, False)]
+    assert emitted == [1, 2]  # the rows so far, after each (not the failed no-remat try)
     args.remat = "off"
-    rows = bench_suite.worker_train(args, sz)["rows"]
+    rows = bench_suite.worker_train(args, sz, lambda res: None)["rows"]
     assert rows[0]["error"].startswith("out of memory") and not rows[0]["config"]["remat"]
     monkeypatch.setattr(bench_suite, "_train_row", lambda *a, **kw: (_ for _ in ()).throw(ValueError("a bug")))
     with pytest.raises(ValueError, match="a bug"):
-        bench_suite.worker_train(args, sz)
+        bench_suite.worker_train(args, sz, lambda res: None)
 
 
 def test_scoring_attention_check_catches_a_wrong_fused_attention(monkeypatch):
@@ -173,3 +175,28 @@ def test_suite_packs_what_ran_before_a_cut_off(tmp_path):
     assert "stage one done" in log
     ok = run_job("fast", [sys.executable, "-c", "print('x')"], str(out), timeout=10, every=0.5)
     assert ok["rc"] == 0 and "no result" in ok["error"]  # ran, but wrote no raw/fast.json
+
+
+def test_a_worker_cut_off_leaves_its_finished_rows(tmp_path, monkeypatch):
+    """What a worker `emit`s is on disk (marked partial) before it ends; its final result replaces it."""
+    import json
+    import types
+
+    from experiments import bench_suite
+
+    (tmp_path / "raw").mkdir()
+    args = types.SimpleNamespace(worker="train", out=str(tmp_path), quick=True, groups=None)
+    raw = tmp_path / "raw" / "train.json"
+
+    def dies(args, sz, emit):
+        emit({"rows": [{"mode": "grouped", "step_s": 0.1}]})
+        raise MemoryError("killed here")
+
+    monkeypatch.setitem(bench_suite.WORKERS, "train", dies)
+    with pytest.raises(MemoryError):
+        bench_suite.run_worker(args)
+    left = json.loads(raw.read_text())
+    assert left["partial"] and left["rows"] == [{"mode": "grouped", "step_s": 0.1}] and left["device"]["platform"]
+    monkeypatch.setitem(bench_suite.WORKERS, "train", lambda args, sz, emit: {"rows": []})
+    bench_suite.run_worker(args)
+    assert "partial" not in json.loads(raw.read_text()) and not list((tmp_path / "raw").glob("*.tmp"))
