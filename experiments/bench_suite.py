@@ -239,6 +239,11 @@ def is_oom(err: BaseException) -> bool:
     return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
 
 
+def oom_message(err: BaseException) -> str:
+    """What a row records of an out-of-memory: the error's first line."""
+    return "out of memory: " + str(err).splitlines()[0][:300]
+
+
 def worker_train(args, sz, emit) -> dict:
     """bench_train's grouped and per-pair steps for the path's preset (`sz["train"]` or `sz["train_lora"]`),
     with this suite's dtypes, remat and prompt lengths; `emit`s the rows so far after each."""
@@ -303,7 +308,7 @@ def worker_train(args, sz, emit) -> dict:
                 except Exception as e:  # noqa: BLE001 -- one OOM row must not end the others
                     if not is_oom(e):
                         raise
-                    row["error"] = "out of memory: " + str(e).splitlines()[0][:300]
+                    row["error"] = oom_message(e)
                 finally:
                     jax.clear_caches()
                 print(f"train {preset} r={rank} {mode} remat={remat}: "
@@ -372,7 +377,7 @@ def worker_sim(args, sz, emit) -> dict:
         except Exception as e:  # noqa: BLE001
             if not is_oom(e):
                 raise
-            runs.append({"batch": b, "error": "out of memory: " + str(e).splitlines()[0][:300]})
+            runs.append({"batch": b, "error": oom_message(e)})
         finally:
             jax.clear_caches()
         emit({"runs": runs})
@@ -421,7 +426,7 @@ def worker_prefs(args, sz, emit) -> dict:
         except Exception as e:  # noqa: BLE001
             if not is_oom(e):
                 raise
-            row["error"] = "out of memory: " + str(e).splitlines()[0][:300]
+            row["error"] = oom_message(e)
         out["rows"].append(row)
         emit(out)
         print(f"prefs {name}: {row}", file=sys.stderr)
@@ -527,8 +532,7 @@ def probe_device_inline() -> dict:
 
 def probe_device() -> dict:
     """What jax.devices() finds, asked in a subprocess, so that this process holds no GPU memory."""
-    code = "import json, jax; d = jax.devices()[0]; print(json.dumps({'platform': d.platform, " \
-           "'device_kind': d.device_kind, 'count': len(jax.devices()), 'jax': jax.__version__}))"
+    code = "import json; from experiments.bench_suite import probe_device_inline as p; print(json.dumps(p()))"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     if proc.returncode:
         raise RuntimeError("cannot query jax.devices(): " + proc.stderr[-500:])
@@ -917,8 +921,8 @@ def main(argv=None) -> int:
     p.add_argument("--peak", choices=sorted(PEAKS), default=None,
                    help="use this device's peaks for the floors (default: from jax.devices(); a CPU has none)")
     p.add_argument("--pack", default=None, metavar="TGZ",
-                   help="after every path, also pack OUT into this .tgz (written to a temporary name, then renamed): "
-                        "a call cut off by its time limit still brings back the paths already run")
+                   help="pack OUT into this .tgz after every benchmark and every 30 s while one runs (written to a "
+                        "temporary name, then renamed): a call cut off by its time limit still brings back what ran")
     p.add_argument("--rebuild", action="store_true",
                    help="run nothing: recompute rows and the table from the results stored in OUT/bench.json")
     p.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
@@ -972,6 +976,7 @@ def main(argv=None) -> int:
                  date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
 
     deadline = time.perf_counter() + args.budget if args.budget else None
+    tick = (lambda: pack(args.out, args.pack)) if args.pack else None  # while a job runs, only its log grows
     for path in only:
         entry = {"jobs": {}}
         bench["paths"][path] = entry  # saved after every job: rows come when the path is done
@@ -985,7 +990,7 @@ def main(argv=None) -> int:
                     if timeout <= 0:
                         entry["jobs"][name] = {"command": " ".join(cmd), "error": "skipped: --budget spent"}
                         continue
-                entry["jobs"][name] = run_job(name, cmd, args.out, timeout, tick=save if args.pack else None)
+                entry["jobs"][name] = run_job(name, cmd, args.out, timeout, tick=tick)
                 save()
             entry["rows"] = ROWS[path]({n: j for n, j in entry["jobs"].items()}, peak)
         except Exception as e:  # noqa: BLE001 -- recorded, and the next path runs
@@ -993,7 +998,6 @@ def main(argv=None) -> int:
             entry["traceback"] = traceback.format_exc()[-2000:]
             print(f"[suite] {path} failed: {entry['error']}", file=sys.stderr)
         entry["seconds"] = round(time.perf_counter() - t0, 1)
-        bench["paths"][path] = entry
         save()
     print(markdown(bench))
     print(f"wrote {bench_path} and bench.md", file=sys.stderr)
