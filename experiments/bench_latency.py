@@ -64,6 +64,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from experiments.bench_oom import is_oom, oom_message
 from rmjax import actions
 from rmjax.actions import BRIDGE_V2_STATS, ActionStats
 from rmjax.instructions import encode_instructions
@@ -103,11 +104,6 @@ def measure(fn, repeats: int) -> dict:
             "first_call_s": first_s, "repeats": repeats}
 
 
-def is_oom(err: Exception) -> bool:
-    text = str(err)
-    return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower() or "OOM" in text
-
-
 def sweep(part: str, batches, run_one, rows: list, save) -> None:
     """`run_one(batch) -> dict` for each batch; an OOM row is recorded and the larger ones skipped."""
     oom_at = None
@@ -122,7 +118,7 @@ def sweep(part: str, batches, run_one, rows: list, save) -> None:
             except Exception as e:  # noqa: BLE001 -- only OOM is recorded; anything else is a bug
                 if not is_oom(e):
                     raise
-                oom_at, row["error"] = b, "out of memory: " + str(e).splitlines()[0][:300]
+                oom_at, row["error"] = b, oom_message(e)
         rows.append(row)
         print(f"{part} batch {b}: " + json.dumps({k: v for k, v in row.items() if k not in ("part", "batch")}),
               file=sys.stderr)
@@ -456,7 +452,7 @@ def main(argv=None) -> int:
         except Exception as e:  # noqa: BLE001
             if not is_oom(e):
                 raise
-            checks.append({"dtype": "float32", "error": "out of memory: " + str(e).splitlines()[0][:300]})
+            checks.append({"dtype": "float32", "error": oom_message(e)})
         finally:
             g32 = s32 = None  # frees the fp32 weights
     if v_state is None:

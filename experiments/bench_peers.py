@@ -44,6 +44,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
+from experiments.bench_oom import is_oom, oom_message  # noqa: E402
 from experiments.bench_latency import INSTRUCTION, LLAMA_SUFFIX_TOKENS, LLAMA_TEXT_TOKENS, shorten_prompt  # noqa: E402
 
 
@@ -156,11 +157,6 @@ def timed(fn, repeats: int, device) -> dict:
     return {"median_ms": float(np.median(ms)), "min_ms": float(ms.min()), "max_ms": float(ms.max()), "repeats": repeats}
 
 
-def is_oom(err: Exception) -> bool:
-    text = str(err)
-    return "out of memory" in text.lower() or "CUDA error: out of memory" in text or "DefaultCPUAllocator" in text
-
-
 def setup(args):
     import torch
 
@@ -207,7 +203,7 @@ def bench_forward(args) -> dict:
         except Exception as e:  # noqa: BLE001 -- an OOM row is a result; the rest go up
             if not is_oom(e):
                 raise
-            row["error"] = "out of memory: " + str(e).splitlines()[0][:300]
+            row["error"] = oom_message(e)
         finally:
             ids = pixels = None
             if device.startswith("cuda"):
@@ -278,7 +274,7 @@ def bench_train(args) -> dict:
     except Exception as e:  # noqa: BLE001
         if not is_oom(e):
             raise
-        out["error"] = "out of memory: " + str(e).splitlines()[0][:300]
+        out["error"] = oom_message(e)
     print(f"peer train {args.preset}: {json.dumps({k: v for k, v in out.items() if k != 'machine'})}", file=sys.stderr)
     return out
 

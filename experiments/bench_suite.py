@@ -87,6 +87,7 @@ import traceback
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+from experiments.bench_oom import is_oom, oom_message  # noqa: E402 -- needs ROOT on the path
 HERE = os.path.join(ROOT, "experiments")
 PATHS = ("score", "train", "train_lora", "sim", "scaling", "prefs", "latency")
 
@@ -232,16 +233,6 @@ def compiled_cost(jitted, *args) -> dict:
 
         out.update(arg_bytes=int(sum(x.nbytes for x in jax.tree.leaves(args) if hasattr(x, "nbytes"))), out_bytes=0)
     return out
-
-
-def is_oom(err: BaseException) -> bool:
-    text = str(err)
-    return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
-
-
-def oom_message(err: BaseException) -> str:
-    """What a row records of an out-of-memory: the error's first line."""
-    return "out of memory: " + str(err).splitlines()[0][:300]
 
 
 def worker_train(args, sz, emit) -> dict:
