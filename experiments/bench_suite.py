@@ -235,6 +235,14 @@ def compiled_cost(jitted, *args) -> dict:
     return out
 
 
+def accelerated() -> bool:
+    """Whether the train workers take the accelerator's settings (bf16 compute, a bf16 frozen base
+    under LoRA, bf16 matmuls timed alone, cuDNN attention tried)."""
+    import jax
+
+    return jax.devices()[0].platform != "cpu"
+
+
 def worker_train(args, sz, emit) -> dict:
     """bench_train's grouped and per-pair steps for the path's preset (`sz["train"]` or `sz["train_lora"]`),
     with this suite's dtypes, remat and prompt lengths; `emit`s the rows so far after each."""
@@ -246,7 +254,7 @@ def worker_train(args, sz, emit) -> dict:
     from rmjax.models.lora import LoRAConfig, trainable_filter
     from rmjax.models.verifier import abstract_verifier, count_params, verifier_preset
 
-    gpu = jax.devices()[0].platform != "cpu"
+    gpu = accelerated()
     rows = []
     for spec in [sz[args.worker]]:
         preset, rank = spec["preset"], spec["lora_rank"]

@@ -200,3 +200,26 @@ def test_a_worker_cut_off_leaves_its_finished_rows(tmp_path, monkeypatch):
     monkeypatch.setitem(bench_suite.WORKERS, "train", lambda args, sz, emit: {"rows": []})
     bench_suite.run_worker(args)
     assert "partial" not in json.loads(raw.read_text()) and not list((tmp_path / "raw").glob("*.tmp"))
+
+
+def test_train_worker_runs_with_the_accelerators_settings(monkeypatch):
+    """The GPU run's train rows, unstubbed, at tiny size on the CPU: bf16 compute, a bf16 frozen
+    base under LoRA, the parts and the bf16 matmuls timed alone, and cuDNN tried and refused (there is
+    none here) without ending the row. A first GPU call is too scarce to find such a bug in."""
+    import argparse
+
+    import jax.numpy as jnp
+
+    from experiments import bench_suite
+
+    monkeypatch.setattr(bench_suite, "accelerated", lambda: True)
+    args = argparse.Namespace(worker="train_lora", remat="auto", attention="einsum", byte_prompt=False,
+                              no_attribution=False)
+    sz = {**bench_suite.sizes(quick=True), "steps": 1}
+    rows = bench_suite.worker_train(args, sz, lambda res: None)["rows"]
+    assert [r["mode"] for r in rows] == ["grouped", "per-pair"] and not any("error" in r for r in rows)
+    grouped = rows[0]
+    assert grouped["config"]["dtype"] == "bfloat16" and grouped["config"]["param_dtype"] == "bfloat16"
+    assert "error" in grouped["attention_alone"]["cudnn"]  # tried; the CPU has no cuDNN
+    assert jnp.isfinite(grouped["loss"]) and grouped["step_s"] > 0 and grouped["comparisons"] == 2 * 28
+    assert grouped["gemm"] and grouped["gemm_merged"] and grouped["trainable"] < grouped["params"]
