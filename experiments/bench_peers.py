@@ -238,10 +238,12 @@ def bench_train(args) -> dict:
     if args.lora_rank:
         model = add_lora(model, args.lora_rank)
     if args.grad_ckpt:
-        # transformers 5.2x renamed it; the GPU image has an earlier 5.x.
-        enable = (getattr(model.backbone, "activation_checkpointing_enable", None)
-                  or model.backbone.gradient_checkpointing_enable)
-        enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+        # transformers 5.2x renamed it and its kwargs argument; the GPU image has an earlier 5.x.
+        no_reentrant = {"use_reentrant": False}
+        if hasattr(model.backbone, "activation_checkpointing_enable"):
+            model.backbone.activation_checkpointing_enable(activation_checkpointing_kwargs=no_reentrant)
+        else:
+            model.backbone.gradient_checkpointing_enable(gradient_checkpointing_kwargs=no_reentrant)
     model.train()
     trainable = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(trainable, lr=2e-5, weight_decay=0.0)
@@ -250,6 +252,8 @@ def bench_train(args) -> dict:
     out = {"peer": "transformers LlavaModel + head, per-pair (two full sequences per comparison), AdamW",
            "preset": args.preset, "dtype": dtype_name, "lora_rank": args.lora_rank, "grad_ckpt": args.grad_ckpt,
            "params": sum(p.numel() for p in model.parameters()), "trainable": sum(p.numel() for p in trainable),
+           "grad_ckpt_on": bool(getattr(model.backbone, "is_activation_checkpointing",
+                                        getattr(model.backbone, "is_gradient_checkpointing", False))),
            "pairs": pairs, "lengths": lengths, "sequence_length": sequence_length(lengths),
            "machine": machine(device)}
     try:
@@ -271,6 +275,7 @@ def bench_train(args) -> dict:
         out.update(timed(step, args.steps, device))
         out["step_s"] = out["median_ms"] / 1e3
         out["comparisons_per_s"] = pairs / out["step_s"]
+        out["loss"] = float(step())
     except Exception as e:  # noqa: BLE001
         if not is_oom(e):
             raise
