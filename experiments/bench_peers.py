@@ -252,8 +252,9 @@ def bench_train(args) -> dict:
     out = {"peer": "transformers LlavaModel + head, per-pair (two full sequences per comparison), AdamW",
            "preset": args.preset, "dtype": dtype_name, "lora_rank": args.lora_rank, "grad_ckpt": args.grad_ckpt,
            "params": sum(p.numel() for p in model.parameters()), "trainable": sum(p.numel() for p in trainable),
-           "grad_ckpt_on": bool(getattr(model.backbone, "is_activation_checkpointing",
-                                        getattr(model.backbone, "is_gradient_checkpointing", False))),
+           "grad_ckpt_on": bool(model.backbone.is_activation_checkpointing
+                                if hasattr(model.backbone, "is_activation_checkpointing")
+                                else model.backbone.is_gradient_checkpointing),
            "pairs": pairs, "lengths": lengths, "sequence_length": sequence_length(lengths),
            "machine": machine(device)}
     try:
@@ -270,7 +271,7 @@ def bench_train(args) -> dict:
             loss.backward()
             opt.step()
             opt.zero_grad(set_to_none=True)
-            return loss
+            return loss.detach()
 
         out.update(timed(step, args.steps, device))
         out["step_s"] = out["median_ms"] / 1e3
