@@ -1,0 +1,19 @@
+"""bench_latency's scoring path as the GPU run's score call runs it (bf16, LLaMA prompt lengths),
+at tiny size on the CPU: both scoring checks run and pass, and the table has both batches."""
+
+import json
+
+
+def test_score_call_in_bf16_checks_against_fp32_and_full_sequences(tmp_path):
+    from experiments import bench_latency
+
+    out = tmp_path / "score.json"
+    rc = bench_latency.main(["--verifier-preset", "tiny", "--policy-preset", "tiny", "--parts", "verifier",
+                             "--batches", "4,8", "--repeats", "1", "--llama-lengths", "--dtype", "bfloat16",
+                             "--attention", "einsum", "--out", str(out)])
+    r = json.loads(out.read_text())
+    assert rc == 0 and r["check"]["passed"]
+    assert [c["dtype"] for c in r["check"]["runs"]] == ["float32", "bfloat16"]
+    assert r["check"]["bfloat16_vs_float32"]["max_abs_diff"] > 0  # the bf16 run really was bf16
+    assert [row["batch"] for row in r["rows"] if row.get("part") == "verifier"] == [4, 8]
+    assert all(row["actions_per_s"] > 0 for row in r["rows"])
