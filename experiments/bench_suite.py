@@ -75,6 +75,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import io
 import json
 import math
 import os
@@ -88,6 +89,7 @@ import traceback
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 from experiments.bench_oom import is_oom, oom_message  # noqa: E402 -- needs ROOT on the path
+from rmjax.fileio import atomic_write_bytes, atomic_write_text  # noqa: E402
 HERE = os.path.join(ROOT, "experiments")
 PATHS = ("score", "train", "train_lora", "sim", "scaling", "prefs", "latency")
 
@@ -443,8 +445,6 @@ class _Tuple:
 
 
 def worker_scaling(args, sz, emit) -> dict:  # one measurement: nothing to emit early
-    import io
-
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -506,10 +506,8 @@ def run_worker(args) -> int:
     path = os.path.join(args.out, "raw", f"{args.worker}.json")
     device = probe_device_inline()
 
-    def write(result: dict) -> None:  # temporary name, then rename: never a half-written file
-        with open(path + ".tmp", "w") as f:
-            json.dump({**result, "device": device}, f, indent=2)
-        os.replace(path + ".tmp", path)
+    def write(result: dict) -> None:
+        atomic_write_text(path, json.dumps({**result, "device": device}, indent=2))
 
     # What is done so far, marked partial, so a worker killed at its time limit still leaves its
     # finished rows (the suite reads them back and builds the table from them).
@@ -887,10 +885,10 @@ def markdown(bench: dict) -> str:
 
 def pack(folder: str, dest: str) -> None:
     """Write `folder` as a gzipped tarball at `dest` (its top entry the folder's name), atomically."""
-    tmp = dest + ".tmp"
-    with tarfile.open(tmp, "w:gz") as tar:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz") as tar:
         tar.add(folder, arcname=os.path.basename(os.path.normpath(folder)))
-    os.replace(tmp, dest)
+    atomic_write_bytes(dest, buf.getvalue())
 
 
 def main(argv=None) -> int:
@@ -942,11 +940,9 @@ def main(argv=None) -> int:
         with open(bench_path) as f:
             bench = json.load(f)
 
-    def save():
-        with open(bench_path, "w") as f:
-            json.dump(bench, f, indent=2)
-        with open(os.path.join(args.out, "bench.md"), "w") as f:
-            f.write(markdown(bench))
+    def save():  # bench.json keeps the paths in the order they ran (no sort_keys)
+        atomic_write_text(bench_path, json.dumps(bench, indent=2))
+        atomic_write_text(os.path.join(args.out, "bench.md"), markdown(bench))
         if args.pack:
             pack(args.out, args.pack)
 
