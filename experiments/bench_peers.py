@@ -237,10 +237,12 @@ def bench_train(args) -> dict:
     model, config = build_reward_model(cfg, device, store)
     if args.lora_rank:
         model = add_lora(model, args.lora_rank)
+    # transformers 5.2x renamed gradient checkpointing to activation checkpointing (the methods, their
+    # kwargs argument and the flag); the GPU image has an earlier 5.x.
+    renamed = hasattr(model.backbone, "activation_checkpointing_enable")
     if args.grad_ckpt:
-        # transformers 5.2x renamed it and its kwargs argument; the GPU image has an earlier 5.x.
         no_reentrant = {"use_reentrant": False}
-        if hasattr(model.backbone, "activation_checkpointing_enable"):
+        if renamed:
             model.backbone.activation_checkpointing_enable(activation_checkpointing_kwargs=no_reentrant)
         else:
             model.backbone.gradient_checkpointing_enable(gradient_checkpointing_kwargs=no_reentrant)
@@ -252,14 +254,15 @@ def bench_train(args) -> dict:
     out = {"peer": "transformers LlavaModel + head, per-pair (two full sequences per comparison), AdamW",
            "preset": args.preset, "dtype": dtype_name, "lora_rank": args.lora_rank, "grad_ckpt": args.grad_ckpt,
            "params": sum(p.numel() for p in model.parameters()), "trainable": sum(p.numel() for p in trainable),
-           "grad_ckpt_on": bool(model.backbone.is_activation_checkpointing
-                                if hasattr(model.backbone, "is_activation_checkpointing")
+           "grad_ckpt_on": bool(model.backbone.is_activation_checkpointing if renamed
                                 else model.backbone.is_gradient_checkpointing),
            "pairs": pairs, "lengths": lengths, "sequence_length": sequence_length(lengths),
            "machine": machine(device)}
     try:
         ids, pixels = make_inputs(cfg, config, lengths, 2 * pairs, device, dtype)
         delta_star = torch.rand(pairs, device=device) * 0.1
+
+        last_loss = []
 
         def step():
             with autocast:
@@ -271,12 +274,12 @@ def bench_train(args) -> dict:
             loss.backward()
             opt.step()
             opt.zero_grad(set_to_none=True)
-            return loss.detach()
+            last_loss[:] = [loss.detach()]  # read after timing: no host sync inside a timed step
 
         out.update(timed(step, args.steps, device))
         out["step_s"] = out["median_ms"] / 1e3
         out["comparisons_per_s"] = pairs / out["step_s"]
-        out["loss"] = float(step())
+        out["loss"] = float(last_loss[0])
     except Exception as e:  # noqa: BLE001
         if not is_oom(e):
             raise
