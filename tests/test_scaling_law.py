@@ -34,11 +34,25 @@ def test_fit_recovers_an_exact_power_law():
 def test_bootstrap_interval_covers_the_true_exponent():
     rng = np.random.default_rng(1)
     ks = log_grid(256)
-    curves = 0.4 * ks[None, :] ** -0.2 * np.exp(rng.normal(0, 0.1, size=(200, 1)))  # per-tuple scale noise
+    # Per-point noise, so the resampled mean curves differ in slope and the interval has real width.
+    curves = 0.4 * ks[None, :] ** -0.2 * np.exp(rng.normal(0, 0.1, size=(200, len(ks))))
     out = bootstrap(curves, ks, reps=300, seed=0)
     lo, hi = out["b_ci"]
-    assert lo <= -0.2 <= hi and hi - lo < 0.05
+    assert lo <= -0.2 <= hi and 1e-3 < hi - lo < 0.05
+    mean = curves.mean(axis=0)
+    assert lo <= fit_power_law(ks, mean)["b"] <= hi
     assert len(out["nrmse_ci"]) == len(ks)
+    assert all(a <= m <= b for (a, b), m in zip(out["nrmse_ci"], mean))
+
+
+def test_bootstrap_of_scale_noise_alone_keeps_the_exponent():
+    # Scale noise per tuple leaves every resampled mean an exact power law with b = -0.2, so the
+    # interval collapses onto it (to rounding: compare with a tolerance, not with <=).
+    rng = np.random.default_rng(1)
+    ks = log_grid(256)
+    curves = 0.4 * ks[None, :] ** -0.2 * np.exp(rng.normal(0, 0.1, size=(200, 1)))
+    lo, hi = bootstrap(curves, ks, reps=50, seed=0)["b_ci"]
+    assert lo == pytest.approx(-0.2, abs=1e-9) and hi == pytest.approx(-0.2, abs=1e-9)
 
 
 def test_sweep_command_writes_json_plot_and_report(bridge_debug_dir, tmp_path, capsys):
