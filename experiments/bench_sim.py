@@ -42,8 +42,7 @@ def bench_mjx(task: str, batches, seconds: float, image_size: int) -> list[dict]
     env = make_env(task)
     substeps = env.config.substeps
     spec = render.make_spec(scene.build_model(task), scene.CAMERA_NAME, image_size, image_size)
-    reset = jax.jit(env.reset, static_argnums=1)
-    step = jax.jit(env.step)
+    reset, step = env.jit.reset, env.jit.step
     draw = jax.jit(render.render_data, static_argnums=0)
     rows = []
     for b in batches:

@@ -158,7 +158,7 @@ def make_selector(name: str, policy, score_fn, stats, cfg: EvalConfig, env=None)
 
 
 def run_task(task: str, cfg: EvalConfig, policy, make_score) -> dict:
-    from sim_mjx.env import make_env
+    from sim_mjx.env import make_env, physics_jit
 
     env = make_env(task, image_size=policy.image_size[0])
     instr = jnp.asarray(encode_instructions([env.instruction] * cfg.envs, policy.instruction_len))
@@ -168,7 +168,7 @@ def run_task(task: str, cfg: EvalConfig, policy, make_score) -> dict:
         selector = make_selector(name, policy, score_fn, policy.stats, cfg, env)
         needs_state = getattr(selector, "needs_env_state", False)
 
-        @jax.jit
+        @physics_jit
         def control(key, state, selector=selector, needs_state=needs_state):
             # One compiled control step: render, observe, select, step (one dispatch per step).
             obs = {"image": env.render(state), "state": env.observation(state)}

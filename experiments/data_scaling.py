@@ -10,7 +10,8 @@ verifier (`--config`, tiny by default) is trained on it with `rmjax verifier tra
 for every size: `--steps` steps of `--groups-per-batch` groups). Each run is then measured on the
 held-out groups H with the verifier report's pairwise metrics and, with `--sim-envs N`, by
 closed-loop success of the RoboMonkey selector in sim_mjx (`experiments.closed_loop`; slow on a
-CPU, ~17 env-steps/s), next to the greedy policy once. Both are plotted against n on a log axis.
+CPU, a compile of a minute or more per task and selector), next to the greedy policy once. Both are
+plotted against n on a log axis.
 
 Rerunning the same command resumes: written subsets are kept, finished training runs are not
 trained again. Writes OUT/data_scaling.json, OUT/data_scaling.png, OUT/report.md, OUT/config.json.

@@ -1,8 +1,8 @@
 """Batched, pure WidowX task env on MJX: reset / step / success / observation.
 
     env = Env(EnvConfig(task="put_carrot_on_plate"))
-    state = jax.jit(env.reset, static_argnums=1)(jax.random.key(0), 16)   # batch of 16
-    state = jax.jit(env.step)(state, actions)                               # actions [16, 7]
+    state = env.jit.reset(jax.random.key(0), 16)   # batch of 16 (physics_jit: see its docstring)
+    state = env.jit.step(state, actions)           # actions [16, 7]
     env.observation(state)  # [16, 7] EEF x, y, z, roll, pitch, yaw, gripper
     env.success(state)      # bool [16], judged on the state it is given (the episode's last)
 
@@ -67,6 +67,25 @@ class EnvState:
     t: jax.Array
 
 
+def physics_jit(fn: Callable, **jit_kwargs) -> Callable:
+    """`jax.jit` for a function that steps MJX physics.
+
+    On the CPU, jaxlib < 0.11 generates loop fusions (XLA's MLIR fusion emitter) that recompute each
+    shared subexpression once per use: exponential in the depth of MJX's quaternion-product chains in
+    forward kinematics. A batch of 16 envs ran 638 physics steps/s with it and 16,498 without it
+    (BENCHMARKS.md, "MJX on the CPU"). It is turned off for physics only, because the ray-caster runs
+    1.6x slower without it. JAX 0.11 fixed the emitter and dropped the option (passing it there is an
+    error), and GPUs never used it."""
+    return jax.jit(fn, compiler_options=_physics_compiler_options(), **jit_kwargs)
+
+
+@functools.lru_cache(maxsize=None)
+def _physics_compiler_options() -> dict | None:
+    if jax.default_backend() == "cpu" and jax.__version_info__ < (0, 11):
+        return {"xla_cpu_use_fusion_emitters": False}
+    return None
+
+
 class JittedEnv(NamedTuple):
     reset: Callable[[jax.Array, int], EnvState]
     step: Callable[[EnvState, jax.Array], EnvState]
@@ -97,7 +116,7 @@ class Env:
     @functools.cached_property
     def jit(self) -> "JittedEnv":
         """This env's functions under jax.jit, compiled once per env and shared by every caller."""
-        return JittedEnv(jax.jit(self.reset, static_argnums=1), jax.jit(self.step),
+        return JittedEnv(physics_jit(self.reset, static_argnums=1), physics_jit(self.step),
                          jax.jit(self.observation), jax.jit(self.success), jax.jit(self.render))
 
     @functools.cached_property

@@ -145,6 +145,20 @@ def test_step_shapes_and_determinism(env, state0):
     assert env.jit.success(s1).shape == (B,)
 
 
+def test_physics_jit_agrees_with_the_default_compile(env, state0):
+    """`Env.jit` compiles physics with XLA's CPU fusion emitter off where it is slow (jaxlib < 0.11);
+    that changes code generation only, so one control step (40 substeps, contacts included) must
+    match plain `jax.jit` to float32 rounding."""
+    if jax.default_backend() == "cpu" and jax.__version_info__ < (0, 11):
+        assert env_lib._physics_compiler_options() == {"xla_cpu_use_fusion_emitters": False}
+    action = jnp.tile(jnp.array([0.02, 0.01, -0.03, 0.0, 0.05, -0.1, 0.0]), (B, 1))
+    ours, default = env.jit.step(state0, action), jax.jit(env.step)(state0, action)
+    np.testing.assert_allclose(ours.data.qpos, default.data.qpos, atol=2e-5)
+    np.testing.assert_allclose(ours.data.qvel, default.data.qvel, atol=2e-4)
+    np.testing.assert_allclose(ours.data.xpos, default.data.xpos, atol=2e-5)
+    np.testing.assert_allclose(ours.q_cmd, default.q_cmd, atol=1e-6)  # IK, also kinematics
+
+
 def _drive_to(env, state, pos, yaw, steps):
     """Feeds actions that move the EEF target to pos [B, 3], yaw [B] (clipped per step by the env)."""
     for _ in range(steps):

@@ -36,8 +36,8 @@ def test_oracle_lookahead_matches_stepping_each_candidate_alone_and_picks_the_be
     env, state, cands = setup
     oracle = SimOracle(env, lambda rng, obs, instr: cands, lookahead=2)
     # One compile for both (MJX compiles slowly on CPU): the oracle's progress table and its pick.
-    got, picked = jax.jit(lambda s: (rollout_progress(env, s, cands, 2),
-                                     oracle.select(jax.random.key(0), {}, None, s)))(state)
+    got, picked = env_lib.physics_jit(lambda s: (rollout_progress(env, s, cands, 2),
+                                                 oracle.select(jax.random.key(0), {}, None, s)))(state)
     rows = jax.tree_util.tree_map(lambda x: jnp.repeat(x, 2, axis=0), state)  # env 0, env 0, env 1, env 1
     flat = cands.reshape(4, 7)
     for _ in range(2):
