@@ -1,4 +1,4 @@
-"""`make demo`: the whole rmjax flow on the embedded default, on a CPU, in about a quarter of an hour.
+"""`make demo`: the whole rmjax flow on the embedded default, on a CPU, in about ten minutes.
 
     sim demos (4 tasks) -> base policy -> preferences -> tiny verifier -> scaling sweep
         -> verifier report -> closed-loop evaluation -> runs/demo/index.md
@@ -31,7 +31,7 @@ DEBUG_SET = os.path.normpath(os.path.join(HERE, "..", "..", "shared", "data", "b
 # the baseline, RoboMonkey and the bound the simulator gives. README.md has the run with all of them.
 SELECTORS = "greedy,robomonkey,sim-oracle"
 # Two of the four tasks (a flat target and a stack): each task is a compile per selector on a CPU, and
-# the demo's 15 minutes do not hold four. README.md has the run on all four.
+# the demo's ten minutes do not hold four. README.md has the run on all four.
 EVAL_TASKS = "put_carrot_on_plate,stack_green_block_on_yellow_block"
 
 
