@@ -115,7 +115,8 @@ class Env:
 
     @functools.cached_property
     def jit(self) -> "JittedEnv":
-        """This env's functions under jax.jit, compiled once per env and shared by every caller."""
+        """This env's functions under jax.jit (reset and step under `physics_jit`), compiled once per env
+        and shared by every caller."""
         return JittedEnv(physics_jit(self.reset, static_argnums=1), physics_jit(self.step),
                          jax.jit(self.observation), jax.jit(self.success), jax.jit(self.render))
 

@@ -7,8 +7,8 @@ open-loop straight-line move), and the candidate whose copy ends with the highes
 is acted on in the real env. It is the best a verifier scoring the same candidates could do with a
 perfect model of the next `lookahead` steps, so it bounds what a learned verifier can buy.
 
-The copies are stepped as one batch of B * K envs inside the caller's jit (`env.physics_jit`, as for
-any program that steps physics); nothing leaves the device.
+The copies are stepped as one batch of B * K envs inside the caller's jit (`sim_mjx.env.physics_jit`,
+as for any program that steps physics); nothing leaves the device.
 """
 
 from __future__ import annotations
