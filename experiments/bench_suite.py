@@ -359,7 +359,7 @@ def worker_sim(args, sz, emit) -> dict:
     from experiments.bench_sim import bench_mjx
     from sim_mjx import render as render_lib
     from sim_mjx import scene
-    from sim_mjx.env import make_env
+    from sim_mjx.env import make_env, physics_jit
 
     env = make_env(args.task)
     spec = render_lib.make_spec(env.mj_model, scene.CAMERA_NAME, 64, 64)
@@ -370,8 +370,8 @@ def worker_sim(args, sz, emit) -> dict:
         try:
             rows = bench_mjx(args.task, [b], sz["sim_seconds"], 64)
             # Floors: one physics step (mjx.step over the batch) and one render, costed by XLA.
-            data = jax.jit(env.reset, static_argnums=1)(jax.random.key(0), b).data
-            physics = compiled_cost(jax.jit(jax.vmap(lambda d: mjx.step(env.model, d))), data)
+            data = env.jit.reset(jax.random.key(0), b).data  # bench_mjx compiled it for this batch
+            physics = compiled_cost(physics_jit(jax.vmap(lambda d: mjx.step(env.model, d))), data)
             frames = compiled_cost(draw, data.geom_xpos, data.geom_xmat, cam(data.cam_xpos), cam(data.cam_xmat))
             runs.append({"mjx": rows, "batch": b, "substeps": rows[0]["substeps"], "physics_step_cost": physics,
                          "render_cost": frames})
