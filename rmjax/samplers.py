@@ -22,9 +22,11 @@ from typing import Mapping, Protocol
 import jax
 import jax.numpy as jnp
 
-from rmjax import actions
+from rmjax import actions, cpu_linalg
 from rmjax.actions import ACTION_DIM, NUM_BINS, NUM_NORMALIZED, ActionStats
 from rmjax.errors import ConfigError
+
+cpu_linalg.install()  # fit_gaussian factors a covariance per state
 
 Observations = Mapping[str, jax.Array]
 

@@ -5,3 +5,9 @@ actions into joint targets (damped-least-squares IK), `env` is the batched pure 
 API, `render` the batched JAX ray-caster, `expert` the scripted experts, and `export` writes their
 demonstrations as Bridge-format RLDS.
 """
+
+from rmjax import cpu_linalg
+
+# MJX factors the mass matrix and the solver's Hessian, and the IK solves, once per env on every step:
+# batched LAPACK calls, which can deadlock under jaxlib < 0.11 on the CPU (see rmjax.cpu_linalg).
+cpu_linalg.install()
