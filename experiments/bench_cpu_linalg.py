@@ -1,6 +1,6 @@
 """MJX env steps on the CPU with jaxlib's LAPACK lowering against rmjax.cpu_linalg's, in one process.
 
-    python experiments/bench_cpu_linalg.py [--batches 16,64,192] [--big 256,1024] [--seconds 4]
+    python experiments/bench_cpu_linalg.py [--batches 8,16,64,192] [--big 256,1024] [--seconds 4]
         [--out experiments/results/bench_cpu_linalg.json]
 
 jaxlib < 0.11 can deadlock in batched LAPACK calls (rmjax.cpu_linalg says how); `import sim_mjx`
@@ -37,7 +37,7 @@ def _set_cpu_rules(rules):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", default="put_carrot_on_plate")
-    ap.add_argument("--batches", default="16,64,192", help="batches timed both ways")
+    ap.add_argument("--batches", default="8,16,64,192", help="batches timed both ways")
     ap.add_argument("--big", default="256,1024", help="batches timed with the replacement only")
     ap.add_argument("--seconds", type=float, default=4.0, help="timing window per variant and batch")
     ap.add_argument("--out", default="experiments/results/bench_cpu_linalg.json")
@@ -59,13 +59,16 @@ def main(argv=None) -> int:
         _set_cpu_rules(rules)
         jax.clear_caches()  # else the second variant reuses the first one's lowering
         try:
+            t0 = time.perf_counter()
             c = physics_jit(env.step).lower(state, action).compile()
+            compile_s[rules is lapack] = time.perf_counter() - t0
         finally:
             _set_cpu_rules(ours)
         if ("lapack" in c.as_text()) != (rules is lapack):
             raise RuntimeError("the compiled step does not use the lowering it was built with")
         return c
 
+    compile_s = {}
     rows = []
     both = [int(b) for b in args.batches.split(",") if b]
     big = [int(b) for b in args.big.split(",") if b]
@@ -76,7 +79,9 @@ def main(argv=None) -> int:
         if b in both:
             variants["lapack"] = compiled(lapack, state, action)
         outs = {k: c(state, action) for k, c in variants.items()}
-        row = {"batch": b, "substeps": substeps}
+        row = {"batch": b, "substeps": substeps, "cpu_linalg_compile_s": compile_s[False]}
+        if b in both:
+            row["lapack_compile_s"] = compile_s[True]
         if "lapack" in outs:
             row["max_abs_qpos_diff"] = float(jnp.abs(outs["lapack"].data.qpos - outs["cpu_linalg"].data.qpos).max())
         times = {k: [] for k in variants}

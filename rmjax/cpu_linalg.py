@@ -12,9 +12,10 @@ batch inline.
 CPU to code that XLA compiles itself, under jaxlib < 0.11 only: Cholesky of a real matrix of order
 <= `UNROLL_MAX_ORDER` unrolled at trace time, entry by entry (XLA's own CholeskyOp, a while loop
 over columns, made a 64-env MJX step 2.1x slower: 143 -> 304 ms), larger or complex ones by XLA's
-CholeskyOp; triangular solve by XLA's TriangularSolveOp; LU by JAX's own blocked LU. A control step
-then runs within 8% of LAPACK's time at 16-192 envs, and runs 256 envs (where LAPACK hung) and 1,024
-(`experiments/bench_cpu_linalg.py`; BENCHMARKS.md, "MJX on the CPU"). GPUs are untouched.
+CholeskyOp; triangular solve by XLA's TriangularSolveOp; LU by JAX's own blocked LU. GPUs are
+untouched. A control step then costs 1.6x LAPACK's time at 8 envs and 1.1-1.2x at 16, is within 4%
+(or faster) from 64 on, compiles about 7 s longer, and runs 256 envs (where LAPACK hung) and 1,024
+(`experiments/bench_cpu_linalg.py`; BENCHMARKS.md, "MJX on the CPU").
 """
 
 from __future__ import annotations
@@ -72,7 +73,7 @@ def _cholesky_lowering(ctx, x):
 
 @functools.lru_cache(maxsize=None)
 def install() -> bool:
-    """Registers the CPU lowerings above where `needed()`; idempotent. Returns whether it did.
+    """Registers the CPU lowerings above where `needed()`; idempotent. Returns whether they are in place.
 
     Programs lowered before the call keep LAPACK, so call it at import, before anything is jitted."""
     if not needed():
