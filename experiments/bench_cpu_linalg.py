@@ -98,12 +98,15 @@ def main(argv=None) -> int:
         rows.append(row)
         print(row, flush=True)
 
-    print("\n| envs | LAPACK ms/step | cpu_linalg ms/step | physics steps/s (cpu_linalg) | max abs qpos diff |")
-    print("| --- | --- | --- | --- | --- |")
+    print("\n| envs | LAPACK ms/step | cpu_linalg ms/step | physics steps/s (cpu_linalg) "
+          "| compile s, LAPACK / cpu_linalg | max abs qpos diff |")
+    print("| --- | --- | --- | --- | --- | --- |")
     for r in rows:
         lap = f"{r['lapack_ms']:.1f}" if "lapack_ms" in r else "not run"
+        lap_c = f"{r['lapack_compile_s']:.1f}" if "lapack_compile_s" in r else "-"
         diff = f"{r['max_abs_qpos_diff']:.1e}" if "max_abs_qpos_diff" in r else ""
-        print(f"| {r['batch']} | {lap} | {r['cpu_linalg_ms']:.1f} | {r['cpu_linalg_physics_steps_per_s']:,.0f} | {diff} |")
+        print(f"| {r['batch']} | {lap} | {r['cpu_linalg_ms']:.1f} | {r['cpu_linalg_physics_steps_per_s']:,.0f} "
+              f"| {lap_c} / {r['cpu_linalg_compile_s']:.1f} | {diff} |")
     meta = {"jax": jax.__version__, "machine": platform.processor() or platform.machine(),
             "cpus": os.cpu_count(), "date": time.strftime("%Y-%m-%d"), "task": args.task}
     with open(args.out + ".tmp", "w") as f:
