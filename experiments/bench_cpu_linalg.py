@@ -56,32 +56,30 @@ def main(argv=None) -> int:
     substeps = env.config.substeps
 
     def compiled(rules, state, action):
+        """The step compiled under `rules`, and the seconds lowering and compiling took."""
         _set_cpu_rules(rules)
         jax.clear_caches()  # else the second variant reuses the first one's lowering
         try:
             t0 = time.perf_counter()
             c = physics_jit(env.step).lower(state, action).compile()
-            compile_s[rules is lapack] = time.perf_counter() - t0
+            seconds = time.perf_counter() - t0
         finally:
             _set_cpu_rules(ours)
         if ("lapack" in c.as_text()) != (rules is lapack):
             raise RuntimeError("the compiled step does not use the lowering it was built with")
-        return c
+        return c, seconds
 
-    compile_s = {}
     rows = []
     both = [int(b) for b in args.batches.split(",") if b]
     big = [int(b) for b in args.big.split(",") if b]
     for b in both + big:
         state = env.jit.reset(jax.random.key(0), b)
         action = jnp.tile(jnp.array([0.01, 0.0, -0.01, 0.0, 0.0, 0.05, 0.5]), (b, 1))
-        variants = {"cpu_linalg": compiled(ours, state, action)}
-        if b in both:
-            variants["lapack"] = compiled(lapack, state, action)
+        row = {"batch": b, "substeps": substeps}
+        variants = {}
+        for name, rules in [("cpu_linalg", ours)] + ([("lapack", lapack)] if b in both else []):
+            variants[name], row[f"{name}_compile_s"] = compiled(rules, state, action)
         outs = {k: c(state, action) for k, c in variants.items()}
-        row = {"batch": b, "substeps": substeps, "cpu_linalg_compile_s": compile_s[False]}
-        if b in both:
-            row["lapack_compile_s"] = compile_s[True]
         if "lapack" in outs:
             row["max_abs_qpos_diff"] = float(jnp.abs(outs["lapack"].data.qpos - outs["cpu_linalg"].data.qpos).max())
         times = {k: [] for k in variants}
