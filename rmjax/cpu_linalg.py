@@ -5,8 +5,8 @@ thread pool and blocking the calling pool thread until the pieces finish. When e
 such a caller, which happens once several batched calls run at the same time inside a loop, nothing
 is left to run the pieces and the program hangs with all threads asleep. MJX meets this on every step
 (the mass matrix and the Newton solver are Cholesky-factored, our IK solves with LU): on a 2-core CPU
-batches of 224, 240, 248 and 256 envs each hung on their first step (192 ran). jaxlib 0.11 runs the
-batch inline.
+batches of 224, 240, 248 and 256 envs each hung on their first step (192 ran). jaxlib 0.11.2 ran 256
+envs (BENCHMARKS.md); a public report says 0.11 runs the batch inline.
 
 `install()` (called by the packages that factor batched matrices) lowers the three primitives on the
 CPU to code that XLA compiles itself, under jaxlib < 0.11 only: Cholesky of a real matrix of order
