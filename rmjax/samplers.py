@@ -22,11 +22,9 @@ from typing import Mapping, Protocol
 import jax
 import jax.numpy as jnp
 
-from rmjax import actions, cpu_linalg
+from rmjax import actions
 from rmjax.actions import ACTION_DIM, NUM_BINS, NUM_NORMALIZED, ActionStats
 from rmjax.errors import ConfigError
-
-cpu_linalg.install()  # fit_gaussian factors a covariance per state
 
 Observations = Mapping[str, jax.Array]
 
@@ -66,30 +64,33 @@ def clip_to_box(candidates: jax.Array, stats: ActionStats) -> jax.Array:
     return jnp.concatenate([head, candidates[..., NUM_NORMALIZED:]], axis=-1)
 
 
-def fit_gaussian(samples: jax.Array, diagonal: bool = False, jitter: float = 1e-10):
-    """Mean `[B, 6]` and Cholesky factor `[B, 6, 6]` of the translation/rotation dims of `[B, m, 7]`.
+def fit_gaussian(samples: jax.Array, diagonal: bool = False):
+    """Mean `[B, 6]` and a square root `S` of the covariance (`S @ S.T = cov`) of the
+    translation/rotation dims of `[B, m, 7]`: `[B, 6, m]`, or `[B, 6, 6]` diagonal with `diagonal`.
 
-    With few samples (m <= 6) the sample covariance is singular; `jitter * I` keeps the factor
-    real, in squared action units (1e-10 is 1e-5 in each dim, far below a token bin).
+    The full root is the centred samples over sqrt(m - 1) rather than a Cholesky factor: with
+    m <= 6 samples the covariance is singular, and in float32 its Cholesky factor comes out NaN for
+    widely spread samples (a fixed jitter small enough not to bias the draws is below the rounding
+    noise), which RoboMonkey would then execute. `mean + S @ z`, `z ~ N(0, I_m)`, has exactly the
+    sample covariance, needs no factorization and costs less.
     """
     x = samples[..., :NUM_NORMALIZED]
     m = x.shape[-2]
     if m < 2:
         raise ConfigError(f"a Gaussian fit needs at least 2 samples per state, got {m}")
     mean = x.mean(axis=-2)
-    centered = x - mean[..., None, :]
-    cov = jnp.einsum("bmi,bmj->bij", centered, centered) / (m - 1)
+    root = jnp.swapaxes(x - mean[..., None, :], -1, -2) / jnp.sqrt(jnp.asarray(m - 1, x.dtype))  # [B, 6, m]
     if diagonal:
-        cov = cov * jnp.eye(NUM_NORMALIZED, dtype=cov.dtype)
-    chol = jnp.linalg.cholesky(cov + jitter * jnp.eye(NUM_NORMALIZED, dtype=cov.dtype))
-    return mean, chol
+        std = jnp.sqrt(jnp.sum(root * root, axis=-1))  # [B, 6]
+        root = std[..., :, None] * jnp.eye(NUM_NORMALIZED, dtype=x.dtype)
+    return mean, root
 
 
 def gaussian_candidates(rng: jax.Array, samples: jax.Array, n: int, diagonal: bool = False) -> jax.Array:
     """`n` draws from the Gaussian fitted to `samples [B, m, 7]`, gripper by vote: `[B, n, 7]`."""
-    mean, chol = fit_gaussian(samples, diagonal)
-    z = jax.random.normal(rng, (samples.shape[0], n, NUM_NORMALIZED), dtype=samples.dtype)
-    head = mean[:, None, :] + jnp.einsum("bij,bnj->bni", chol, z)
+    mean, root = fit_gaussian(samples, diagonal)
+    z = jax.random.normal(rng, (samples.shape[0], n, root.shape[-1]), dtype=samples.dtype)
+    head = mean[:, None, :] + jnp.einsum("bij,bnj->bni", root, z)
     grip = jnp.broadcast_to(majority_gripper(samples)[:, None, None], (samples.shape[0], n, 1))
     return jnp.concatenate([head, grip], axis=-1)
 

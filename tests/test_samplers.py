@@ -33,9 +33,9 @@ def test_random_sampler_draws_bin_centres_uniformly():
 def test_fit_gaussian_matches_numpy():
     rng = np.random.default_rng(0)
     samples = rng.normal(0, 0.01, size=(2, 9, 7)).astype(np.float64)
-    mean, chol = fit_gaussian(jnp.asarray(samples, jnp.float32))
+    mean, root = fit_gaussian(jnp.asarray(samples, jnp.float32))
     np.testing.assert_allclose(mean, samples[..., :6].mean(1), rtol=1e-5, atol=1e-8)
-    cov = np.asarray(chol) @ np.swapaxes(np.asarray(chol), -1, -2)
+    cov = np.asarray(root) @ np.swapaxes(np.asarray(root), -1, -2)
     for b in range(2):
         np.testing.assert_allclose(cov[b], np.cov(samples[b, :, :6], rowvar=False), rtol=1e-3, atol=1e-9)
     _, diag = fit_gaussian(jnp.asarray(samples, jnp.float32), diagonal=True)
@@ -48,10 +48,26 @@ def test_gaussian_draws_follow_the_fit():
     rng = np.random.default_rng(1)
     samples = jnp.asarray(rng.normal(0, 0.02, size=(1, 6, 7)), jnp.float32)
     draws = np.asarray(gaussian_candidates(jax.random.key(3), samples, 20000))
-    mean, chol = fit_gaussian(samples)
+    mean, root = fit_gaussian(samples)
     np.testing.assert_allclose(draws[0, :, :6].mean(0), np.asarray(mean)[0], atol=2e-3)
-    cov = np.asarray(chol)[0] @ np.asarray(chol)[0].T
+    cov = np.asarray(root)[0] @ np.asarray(root)[0].T
     np.testing.assert_allclose(np.cov(draws[0, :, :6], rowvar=False), cov, atol=3e-5)
+    np.testing.assert_allclose(cov, np.cov(np.asarray(samples, np.float64)[0, :, :6], rowvar=False), atol=1e-9)
+
+
+@pytest.mark.parametrize("m", [2, 4, 5])
+def test_gaussian_draws_stay_finite_for_spread_out_samples(m):
+    # A broad policy: bin centres uniform over the whole q01..q99 box, as at a high temperature.
+    # With m <= 6 the covariance is singular; a float32 Cholesky of it came out NaN for about a
+    # third of such states at m = 2 (and RoboMonkey then executed the NaN).
+    samples = RandomSampler().sample(jax.random.key(m), {"state": jnp.zeros((2000, 7))}, None, m)
+    draws = np.asarray(gaussian_candidates(jax.random.key(0), samples, 16))
+    assert np.isfinite(draws).all()
+    _, root = fit_gaussian(samples)
+    x = np.asarray(samples, np.float64)[:25, :, :6]
+    want = np.einsum("bmi,bmj->bij", x - x.mean(1, keepdims=True), x - x.mean(1, keepdims=True)) / (m - 1)
+    np.testing.assert_allclose(np.asarray(root)[:25] @ np.swapaxes(np.asarray(root)[:25], -1, -2), want,
+                               rtol=1e-4, atol=1e-9)
 
 
 def test_majority_gripper_by_hand():
