@@ -110,9 +110,11 @@ def check_verifier_fits(run_dir: str, policy) -> None:
 
 
 def verifier_scorer(run_dir: str, stats, instruction: str):
-    """score_fn(obs, instructions, candidates [B, K, 7]) -> rewards [B, K] from a verifier run."""
+    """score_fn(obs, instructions, candidates [B, K, 7]) -> scores [B, K] from a verifier run, higher
+    is better for either loss (`rmjax.losses.preference_scores`)."""
     from experiments.verifier_cli import verifier_task
     from rmjax import config as config_lib
+    from rmjax.losses import preference_scores
     from rmjax.models.verifier import VerifierConfig, prompt_builder
     from rmjax.train import TrainConfig, load_trained, read_run_config
 
@@ -131,7 +133,8 @@ def verifier_scorer(run_dir: str, stats, instruction: str):
         prompt = PromptBatch(jnp.broadcast_to(one.prefix_ids, (b,) + one.prefix_ids.shape[1:]),
                              jnp.broadcast_to(one.prefix_mask, (b,) + one.prefix_mask.shape[1:]),
                              one.suffix_ids, one.image_index)
-        return nnx.merge(graphdef, state)(obs["image"], prompt, actions.encode(candidates, vocab, stats))
+        rewards = nnx.merge(graphdef, state)(obs["image"], prompt, actions.encode(candidates, vocab, stats))
+        return preference_scores(rewards, train_cfg.loss)
 
     return score
 

@@ -41,6 +41,7 @@ from rmjax.actions import ActionStats
 from rmjax.errors import ConfigError, DataError
 from rmjax.fileio import atomic_write_figure, atomic_write_json, atomic_write_text
 from rmjax.instructions import encode_instructions
+from rmjax.losses import preference_scores
 
 BASELINES = ("majority", "random", "greedy", "oracle")
 VERIFIER_PREFIX = "verifier:"
@@ -235,7 +236,7 @@ class LoadedVerifier:
             out[start:stop] = np.asarray(r)[: stop - start]
             bar.update(stop - start)
         bar.close()
-        return -out if self.loss == "regression" else out
+        return preference_scores(out, self.loss)
 
 
 @functools.partial(jax.jit, static_argnums=0)

@@ -1,4 +1,8 @@
-"""Writing files so that a crash never leaves a half-written one: write a temporary name, rename."""
+"""Writing files so that a crash never leaves a half-written one: write a temporary name, rename.
+
+Metrics logs (`metrics.jsonl`, one JSON object per line) are appended instead; their readers skip a
+last line cut short by a crash, and a resumed run first trims them to its checkpoint's step.
+"""
 
 from __future__ import annotations
 
@@ -40,3 +44,38 @@ def atomic_write_figure(fig, path: str, dpi: int | None = None) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
     atomic_write_bytes(path, buf.getvalue())
+
+
+def append_json_line(path: str, record: dict) -> None:
+    """One JSON line appended to `path` in a single write (flushed: a crash cuts at most that line)."""
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+        f.flush()
+
+
+def read_json_lines(path: str) -> list[dict]:
+    """The records of a JSON-lines file (none if it is missing). A last line without its newline that
+    does not parse is the write a crash cut short and is skipped; any other bad line raises."""
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        text = f.read()
+    lines = text.split("\n")
+    rows = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:  # no newline after it: a torn append
+                break
+            raise
+    return rows
+
+
+def truncate_json_lines(path: str, last_step: int) -> None:
+    """Keep the records of `path` with `step <= last_step` (a resumed run logs the later ones again)."""
+    if os.path.exists(path):
+        rows = [r for r in read_json_lines(path) if r["step"] <= last_step]
+        atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in rows))

@@ -66,3 +66,9 @@ def rmse_regression(rewards: jax.Array, nrmse: jax.Array, valid: jax.Array):
     correct = jnp.where(i_wins, ri < rj, rj < ri)
     pairs = jnp.sum(mask)
     return loss, {"pairs": pairs, "pairwise_accuracy": jnp.sum(mask & correct) / jnp.maximum(pairs, 1)}
+
+
+def preference_scores(rewards, loss: str):
+    """Rewards `[..., K]` of a head trained with `loss` as scores where higher is better (what
+    `rmjax.select` maximizes): the regression head predicts an error, so its scores are `-R`."""
+    return -rewards if loss == "regression" else rewards

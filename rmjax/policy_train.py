@@ -38,7 +38,8 @@ from tqdm.auto import tqdm
 from rmjax.actions import ActionStats
 from rmjax.checkpoint import Checkpointer
 from rmjax.errors import ConfigError
-from rmjax.fileio import atomic_write_bytes, atomic_write_figure, atomic_write_json
+from rmjax.fileio import (append_json_line, atomic_write_figure, atomic_write_json, read_json_lines,
+                          truncate_json_lines)
 from rmjax.models.policy import Policy, PolicyConfig, count_params
 
 CONFIG_FILE = "config.json"
@@ -170,17 +171,7 @@ def check_run_dir(run_dir: str, resolved: Mapping[str, Any]) -> bool:
 
 
 def read_metrics(run_dir: str) -> list[dict[str, Any]]:
-    path = os.path.join(run_dir, METRICS_FILE)
-    if not os.path.exists(path):
-        return []
-    with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
-
-
-def _truncate_metrics(run_dir: str, last_step: int) -> None:
-    """Drop lines logged after the checkpoint we resume from (they will be logged again)."""
-    rows = [r for r in read_metrics(run_dir) if r["step"] <= last_step]
-    atomic_write_bytes(os.path.join(run_dir, METRICS_FILE), "".join(json.dumps(r) + "\n" for r in rows).encode())
+    return read_json_lines(os.path.join(run_dir, METRICS_FILE))
 
 
 def plot_loss(run_dir: str) -> str:
@@ -245,9 +236,8 @@ def train(run_dir: str, policy: PolicyConfig, cfg: TrainConfig, batches: Iterato
         restored = ckpt.restore({"model": nnx.state(model), "optimizer": nnx.state(optimizer)}, start)
         nnx.update(model, restored["model"])
         nnx.update(optimizer, restored["optimizer"])
-        _truncate_metrics(run_dir, start)
-    elif os.path.exists(os.path.join(run_dir, METRICS_FILE)):
-        _truncate_metrics(run_dir, 0)  # a run that died before its first checkpoint starts over
+    metrics_path = os.path.join(run_dir, METRICS_FILE)
+    truncate_json_lines(metrics_path, start)  # lines after the checkpoint (or all, with none) are logged again
     params = count_params(model)
     graphdef, state = nnx.split((model, optimizer))
     # Commit fresh and restored arrays alike to one device: jit's cache tells committed (orbax's)
@@ -268,7 +258,6 @@ def train(run_dir: str, policy: PolicyConfig, cfg: TrainConfig, batches: Iterato
     bar = tqdm(total=cfg.steps, initial=start, disable=not progress, desc="policy train", unit="step",
                dynamic_ncols=True)
     t0 = time.perf_counter()
-    metrics_path = os.path.join(run_dir, METRICS_FILE)
     try:
         for step in range(start, cfg.steps):
             try:
@@ -287,8 +276,7 @@ def train(run_dir: str, policy: PolicyConfig, cfg: TrainConfig, batches: Iterato
                        "grad_norm": float(mean["grad_norm"]), "lr": float(schedule(step)),
                        "loss_per_dim": [round(float(x), 5) for x in mean["loss_per_dim"]],
                        "time_s": round(time.perf_counter() - t0, 3)}
-                with open(metrics_path, "a") as f:
-                    f.write(json.dumps(row) + "\n")
+                append_json_line(metrics_path, row)
                 window = []
                 bar.set_postfix(loss=f"{row['loss']:.3f}")
             bar.update(1)

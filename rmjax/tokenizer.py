@@ -112,7 +112,11 @@ class HFTokenizer:
             path = os.path.join(path, "tokenizer.json")
         if not os.path.isfile(path):
             raise ConfigError(f"tokenizer file {path!r} does not exist")
-        self._tok = tokenizers.Tokenizer.from_file(path)
+        try:
+            self._tok = tokenizers.Tokenizer.from_file(path)
+        except Exception as e:  # the Rust side raises a bare Exception for any parse error
+            raise ConfigError(f"{path} is not a valid tokenizer.json ({e}); point model.tokenizer at the file "
+                              f"from the checkpoint, or use 'byte'") from None
         self.vocab_size = int(vocab_size)
         n = self._tok.get_vocab_size(with_added_tokens=True)
         if n > self.vocab_size:

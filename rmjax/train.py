@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from rmjax import config as config_lib
 from rmjax.errors import ConfigError, UserError
-from rmjax.fileio import atomic_write_text
+from rmjax.fileio import append_json_line, atomic_write_text, truncate_json_lines
 from rmjax.losses import grouped_margin_bradley_terry, rmse_regression
 from rmjax.sharding import batch_sharding, make_mesh, state_shardings
 
@@ -143,11 +143,6 @@ class NonFiniteLoss(UserError):
     pass
 
 
-def _write_json_line(path: str, record: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
-
-
 class _TensorBoard:
     """Scalars to TensorBoard event files, without TensorFlow."""
 
@@ -178,8 +173,12 @@ class Run:
         resolved = json.loads(json.dumps(resolved))  # tuples become lists, as they are stored
         path = os.path.join(self.dir, "config.json")
         if os.path.exists(path):
-            with open(path) as f:
-                existing = json.load(f)
+            try:
+                with open(path) as f:
+                    existing = json.load(f)
+            except json.JSONDecodeError as e:
+                raise ConfigError(f"{path} is not valid JSON ({e}); it was not written by rmjax as it stands: "
+                                  f"restore it or use a new --run") from None
             if existing != resolved:
                 diff = _diff(existing, resolved)
                 raise ConfigError(f"run {run_dir} was started with another config ({diff}); use a new --run "
@@ -339,6 +338,11 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
         start, state, loader_state, _ = restored
         if loader_state is not None:
             batches.set_state(loader_state)
+    # Every process trains; only the first writes the logs (a shared run folder would get one copy
+    # of each line per process). Lines after the checkpoint we resume from are logged again.
+    primary = jax.process_index() == 0
+    if primary:
+        truncate_json_lines(run.metrics, start)
     elif init_from:
         # (model, optimizer): the model's leaves from init_from, the fresh optimizer's kept.
         pretrained = restore_newest(init_from, state)
@@ -350,7 +354,7 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
 
     stop = {"signal": None}
     previous = signal.signal(signal.SIGTERM, lambda signum, frame: stop.update(signal=signum))
-    tb = _TensorBoard(os.path.join(run.dir, "tensorboard"))
+    tb = _TensorBoard(os.path.join(run.dir, "tensorboard")) if primary else None
     bar = tqdm(total=cfg.steps, initial=start, unit="step", file=sys.stderr, disable=not progress, desc="train")
     schedule = lr_schedule(cfg)
     last: dict = {}
@@ -372,7 +376,8 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
                 raise NonFiniteLoss(f"non-finite loss ({metrics['loss']}) at step {done}; stopped without saving "
                                     f"it, last good checkpoint: {kept if kept is not None else 'none'}")
             bar.update(1)
-            if done % cfg.log_every == 0 or done == cfg.steps:
+            evaluate_now = eval_step is not None and (done % cfg.eval_every == 0 or done == cfg.steps)
+            if done % cfg.log_every == 0 or done == cfg.steps or evaluate_now:
                 dt = time.perf_counter() - t_log
                 record = {"step": done, "loss": float(metrics["loss"]),
                           "pairwise_accuracy": float(metrics["pairwise_accuracy"]),
@@ -381,11 +386,12 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
                           "comparisons_per_s": float(metrics["pairs"]) * (groups_since / cfg.groups_per_batch) / dt}
                 if task.flops_per_group:
                     record["model_tflops_per_s"] = task.flops_per_group * groups_since / dt / 1e12
-                if eval_step is not None and (done % cfg.eval_every == 0 or done == cfg.steps):
+                if evaluate_now:
                     record.update(evaluate(eval_step, state, make_eval_batches(), task.prepare, batch_sh,
                                            cfg.eval_batches))
-                _write_json_line(run.metrics, record)
-                tb.scalars(done, {k: v for k, v in record.items() if k != "step"})
+                if primary:
+                    append_json_line(run.metrics, record)
+                    tb.scalars(done, {k: v for k, v in record.items() if k != "step"})
                 bar.set_postfix(loss=f"{record['loss']:.4f}", acc=f"{record['pairwise_accuracy']:.3f}")
                 last = record
                 t_log, groups_since = time.perf_counter(), 0
@@ -397,7 +403,8 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
                 break
     finally:
         bar.close()
-        tb.close()
+        if tb is not None:
+            tb.close()
         run.close()
         signal.signal(signal.SIGTERM, previous)
     return last

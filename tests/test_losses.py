@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rmjax.losses import grouped_margin_bradley_terry, margin_bradley_terry, rmse_regression
+from rmjax.losses import grouped_margin_bradley_terry, margin_bradley_terry, preference_scores, rmse_regression
 
 
 def test_margin_bt_hand_value():
@@ -51,3 +51,9 @@ def test_regression_hand_value():
                                     jnp.array([[True, True, False]]))
     assert float(loss) == pytest.approx((0.25 ** 2 + 0.5 ** 2) / 2)
     assert int(metrics["pairs"]) == 1 and float(metrics["pairwise_accuracy"]) == 0.0  # 0.5 > 0.0 is wrong here
+
+
+def test_preference_scores_rank_the_regression_head_by_minus_r():
+    r = jnp.array([[0.5, 0.0, 0.2]])
+    assert int(jnp.argmax(preference_scores(r, "bt"))) == 0
+    assert int(jnp.argmax(preference_scores(r, "regression"))) == 1  # the least predicted error

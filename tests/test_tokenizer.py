@@ -86,6 +86,9 @@ def test_hf_tokenizer_json(tmp_path):
     assert tok.encode("put the cup", bos=True) == [1, 3, 4, 5] and tok.bos_id == 1
     with pytest.raises(ConfigError, match="vocab_size"):
         tok_lib.load_tokenizer(str(path), 4)
+    path.write_text("not json")
+    with pytest.raises(ConfigError, match="not a valid tokenizer.json"):
+        tok_lib.load_tokenizer(str(path), 600)
 
 
 # ---------------------------------------------------------------------------------------------

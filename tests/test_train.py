@@ -1,6 +1,8 @@
 """The training loop's guarantees: exact resume after kill -9, SIGTERM, NaN, corrupt checkpoints,
 config mismatch, and sharded == unsharded on 8 simulated devices."""
 
+import dataclasses
+import json
 import os
 import shutil
 import signal
@@ -20,7 +22,7 @@ from data_pipeline.generate import PrefsConfig, generate
 from data_pipeline.loader import LoaderConfig, make_loader
 from rmjax.samplers import RandomSampler
 from rmjax.sharding import make_mesh
-from rmjax.train import MeshConfig, OptimConfig, TrainConfig, build_state, make_train_step
+from rmjax.train import MeshConfig, OptimConfig, TrainConfig, build_state, fit, make_train_step, resolved
 
 DRIVER = os.path.join(os.path.dirname(__file__), "toy_train_run.py")
 
@@ -96,13 +98,48 @@ def test_sigterm_saves_and_exits_zero_then_resumes(prefs, tmp_path):
     assert max(steps_saved(out)) == 40
 
 
+def logged_steps(run_dir):
+    return [json.loads(line)["step"] for line in open(os.path.join(run_dir, "metrics.jsonl"))]
+
+
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(prefs, tmp_path):
     out = str(tmp_path / "run")
-    proc = run(prefs, out, 12, "--nan-at", "5", check=False)
+    proc = run(prefs, out, 12, "--nan-at", "6", "--set", "checkpoint_every=4", check=False)
     assert proc.returncode == 2
-    assert "non-finite loss" in proc.stderr and "at step 5" in proc.stderr and "last good checkpoint: 4" in proc.stderr
-    assert steps_saved(out) == [2, 4]
+    assert "non-finite loss" in proc.stderr and "at step 6" in proc.stderr and "last good checkpoint: 4" in proc.stderr
+    assert steps_saved(out) == [4]
     assert jax.tree.leaves(final_params(out, 4))
+    assert logged_steps(out) == [1, 2, 3, 4, 5]
+    # Resuming from 4 logs step 5 again: the log keeps one line per step, and a torn last line
+    # (a crash in mid-append) is dropped rather than breaking the run.
+    with open(os.path.join(out, "metrics.jsonl"), "a") as f:
+        f.write('{"step": 6, "lo')
+    run(prefs, out, 12, "--set", "checkpoint_every=4")
+    assert logged_steps(out) == list(range(1, 13))
+
+
+def test_eval_runs_on_its_own_schedule(prefs, tmp_path):
+    """eval_every need not be a multiple of log_every: held-out metrics at 3, 6, 9 with logs at 2, 4, ..."""
+    cfg = TrainConfig(steps=9, groups_per_batch=8, log_every=2, eval_every=3, eval_batches=1, checkpoint_every=9,
+                      async_checkpoints=False, optim=OptimConfig(lr=1e-3))
+    loader = LoaderConfig(prefs, groups_per_batch=8, image_size=(8, 8), vocab_size=toy_reward.V, seed=1,
+                          num_epochs=None, process_index=0, process_count=1)
+    held_out = dataclasses.replace(loader, num_epochs=1, shuffle=False)
+    out = str(tmp_path / "run")
+    fit(toy_reward.task(), cfg, out, resolved(cfg, loader=loader), lambda: iter(make_loader(loader)),
+        lambda: iter(make_loader(held_out)), progress=False)
+    rows = [json.loads(line) for line in open(os.path.join(out, "metrics.jsonl"))]
+    assert [r["step"] for r in rows] == [2, 3, 4, 6, 8, 9]
+    assert [r["step"] for r in rows if "eval_pairwise_accuracy" in r] == [3, 6, 9]
+
+
+def test_corrupt_run_config_is_exit_2(prefs, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "config.json").write_text('{"train": {"steps": 2')
+    proc = run(prefs, str(out), 2, check=False)
+    assert proc.returncode == 2 and "config.json is not valid JSON" in proc.stderr
+    assert (out / "config.json").read_text() == '{"train": {"steps": 2'  # left for a person to look at
 
 
 def test_corrupt_checkpoint_is_reported_and_the_previous_used(prefs, reference, tmp_path):
