@@ -24,6 +24,9 @@ STEP_FLOAT_FEATURES = ("reward", "discount")
 STEP_BOOL_FEATURES = ("is_first", "is_last", "is_terminal")
 
 
+BRIDGE_VIEWS = tuple(f"image_{i}" for i in range(4))  # the release's camera views; missing ones are zeros
+
+
 def bridge_features(image_size: tuple[int, int] = (64, 64), image_keys: Sequence[str] = ("image_0",),
                     language_embedding: bool = False, action_shape=(ACTION_DIM,), state_shape=(ACTION_DIM,),
                     drop: Sequence[str] = ()) -> tfds.features.FeaturesDict:
@@ -45,7 +48,7 @@ def bridge_features(image_size: tuple[int, int] = (64, 64), image_keys: Sequence
         parent, _, leaf = path.rpartition("/")
         (step[parent] if parent else step).pop(leaf)
     metadata = {"file_path": tfds.features.Text(), "episode_id": tfds.features.Scalar(dtype=np.int32),
-                **{f"has_image_{i}": tfds.features.Scalar(dtype=np.bool_) for i in range(4)},
+                **{f"has_{k}": tfds.features.Scalar(dtype=np.bool_) for k in BRIDGE_VIEWS},
                 "has_language": tfds.features.Scalar(dtype=np.bool_)}
     return tfds.features.FeaturesDict({"steps": tfds.features.Dataset(step), "episode_metadata": metadata})
 
@@ -71,18 +74,26 @@ def make_episode(images: Mapping[str, np.ndarray], states: np.ndarray, actions: 
             "is_first": t == 0, "is_last": last, "is_terminal": last,
         })
     meta = {"file_path": file_path, "episode_id": np.int32(episode_id),
-            **{f"has_image_{i}": f"image_{i}" in images for i in range(4)}, "has_language": bool(texts and texts[0])}
+            **{f"has_{k}": k in images for k in BRIDGE_VIEWS}, "has_language": bool(texts and texts[0])}
     return {"steps": steps, "episode_metadata": meta}
 
 
 def _fit_to_spec(episode: dict, features: tfds.features.FeaturesDict) -> dict:
-    """Drop the fields of an episode that the feature spec leaves out (for the `drop=` variants)."""
+    """Drop the fields of an episode that the feature spec leaves out (for the `drop=` variants), and
+    write the camera views the spec has but the episode lacks as zeros, as Bridge does (its
+    `has_image_i` flags, set by `make_episode`, still say which views are real)."""
     def prune(value, spec):
         if isinstance(spec, tfds.features.FeaturesDict):
             return {k: prune(value[k], spec[k]) for k in spec.keys() if k in value}
         return value
     step_spec = features["steps"].feature
-    return {"steps": [prune(s, step_spec) for s in episode["steps"]],
+    views = [k for k in step_spec["observation"].keys() if k.startswith("image_")]
+
+    def fill(step):
+        obs = step["observation"]
+        blank = {k: np.zeros(step_spec["observation"][k].shape, np.uint8) for k in views if k not in obs}
+        return dict(step, observation={**obs, **blank}) if blank else step
+    return {"steps": [prune(fill(s), step_spec) for s in episode["steps"]],
             "episode_metadata": prune(episode["episode_metadata"], features["episode_metadata"])}
 
 

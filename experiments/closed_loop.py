@@ -59,6 +59,12 @@ class EvalConfig:
     def __post_init__(self):
         from sim_mjx.tasks import TASKS
 
+        if not self.tasks or not self.selectors:
+            raise ConfigError(f"need at least one task and one selector, got tasks {list(self.tasks)} and "
+                              f"selectors {list(self.selectors)}")
+        if (self.horizon is not None and self.horizon < 1) or self.temperature < 0:
+            raise ConfigError(f"need --horizon >= 1 (got {self.horizon}) and --temperature >= 0 "
+                              f"(got {self.temperature})")
         unknown = [t for t in self.tasks if t not in TASKS]
         if unknown:
             raise ConfigError(f"unknown tasks {unknown}; choose from {sorted(TASKS)} or all")
@@ -179,7 +185,7 @@ def run_task(task: str, cfg: EvalConfig, policy, make_score) -> dict:
 
         state = env.jit.reset(jax.random.fold_in(jax.random.key(cfg.seed), 0), cfg.envs)  # same starts for all
         key = jax.random.fold_in(jax.random.key(cfg.seed), 1)
-        horizon = cfg.horizon or env.config.max_episode_steps
+        horizon = env.config.max_episode_steps if cfg.horizon is None else cfg.horizon
         for t in range(horizon):
             state = control(jax.random.fold_in(key, t), state)
         success = np.asarray(env.jit.success(state))

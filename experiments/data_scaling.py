@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import hashlib
 import io
 import json
 import os
@@ -34,7 +35,7 @@ from data_pipeline import shards
 from experiments.provenance import provenance, provenance_markdown
 from experiments.scaling_law import save_figure, style_axes
 from rmjax.errors import EXIT_USER_ERROR, ConfigError, DataError, UserError
-from rmjax.fileio import atomic_write_json, atomic_write_text
+from rmjax.fileio import atomic_write_json, atomic_write_text, read_json_lines
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,8 +68,13 @@ class DataScalingConfig:
             raise ConfigError(f"--sizes has repeats: {self.sizes}")
         if len(self.steps) not in (1, len(self.sizes)) or min(self.steps) < 1:
             raise ConfigError(f"--steps needs one positive value or one per size ({len(self.sizes)}), got {self.steps}")
-        if self.sim_envs < 0:
-            raise ConfigError(f"--sim-envs must be >= 0, got {self.sim_envs}")
+        for name in ("sim_envs", "heldout_groups", "delta_threshold"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
+        if self.groups_per_batch < 1:
+            raise ConfigError(f"--groups-per-batch must be >= 1, got {self.groups_per_batch}")
+        if self.sim_horizon is not None and self.sim_horizon < 1:
+            raise ConfigError(f"--sim-horizon must be >= 1, got {self.sim_horizon}")
         if self.sim_envs and not self.policy:
             raise ConfigError("the closed loop (--sim-envs) needs --policy RUN")
 
@@ -93,6 +99,14 @@ def _group_order(prefs: str, seed: int) -> tuple[list[bytes], np.ndarray]:
     return records, counts
 
 
+def _read_json(path: str) -> dict:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise ConfigError(f"cannot read {path} ({e})") from None
+
+
 def write_subset(prefs: str, out: str, records: list[bytes], counts: np.ndarray, budget: int) -> dict:
     """The shortest prefix of `records` with >= `budget` comparisons (all of them if fewer), as a
     preference folder `out` the loader reads: one shard, its manifest, stats.json and config.json."""
@@ -100,10 +114,20 @@ def write_subset(prefs: str, out: str, records: list[bytes], counts: np.ndarray,
     chosen = records[:take]
     summary = {"groups": take, "comparisons": int(counts[:take].sum()), "budget": budget,
                "capped": bool(counts.sum() < budget)}
+    # What the subset is made of, so a rerun into the same OUT reuses it (and the verifier trained
+    # on it) only when it is the same subset, not one of other preferences or another seed.
+    h = hashlib.sha256()
+    for r in chosen:
+        h.update(len(r).to_bytes(8, "little") + r)
+    source = {"subset_of": os.path.abspath(prefs), "records_sha256": h.hexdigest()}
     manifest_path = shards.manifest_path(out, 0, 1)
-    if os.path.exists(manifest_path):  # written by an earlier run of the same command: same bytes
+    if os.path.exists(manifest_path):
         existing = shards.load_manifest(manifest_path)
-        if existing.get("complete") and existing["shards"][0]["groups"] == take:
+        old = _read_json(os.path.join(out, "config.json"))
+        if {k: old.get(k) for k in source} != source:
+            raise ConfigError(f"{out} holds a subset of {old.get('subset_of')!r} with other records than this "
+                              f"command selects from {prefs!r} (other --prefs or --seed?); use a new --out")
+        if existing.get("complete"):
             return summary
     os.makedirs(out, exist_ok=True)
     name = shards.shard_name(0, 1, 0)
@@ -112,10 +136,8 @@ def write_subset(prefs: str, out: str, records: list[bytes], counts: np.ndarray,
     errs = np.concatenate([g["nrmse"][g["valid"]] for g in groups])
     ties = sum(int(g["valid"].sum()) * (int(g["valid"].sum()) - 1) // 2 for g in groups) - summary["comparisons"]
     shutil.copyfile(os.path.join(prefs, shards.STATS_FILE), os.path.join(out, shards.STATS_FILE))
-    with open(os.path.join(prefs, "config.json")) as f:
-        config = json.load(f)
-    atomic_write_json(os.path.join(out, "config.json"), dict(config, subset_of=os.path.abspath(prefs),
-                                                            comparison_budget=budget))
+    atomic_write_json(os.path.join(out, "config.json"), dict(_read_json(os.path.join(prefs, "config.json")),
+                                                            **source, comparison_budget=budget))
     shards.save_manifest(manifest_path, {
         "process_index": 0, "num_processes": 1, "complete": True,
         "shards": [{"file": name, "index": 0, "sha256": digest, "groups": count,
@@ -143,8 +165,7 @@ def train_verifier(cfg: DataScalingConfig, prefs: str, run: str, steps: int) -> 
     captured = io.StringIO()
     with contextlib.redirect_stdout(captured):  # the command prints its result; ours goes to stdout last
         args.func(args)
-    with open(os.path.join(run, "metrics.jsonl")) as f:
-        lines = [json.loads(line) for line in f if line.strip()]
+    lines = read_json_lines(os.path.join(run, "metrics.jsonl"))
     return lines[-1] if lines else {}
 
 

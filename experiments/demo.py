@@ -23,7 +23,7 @@ import time
 from experiments import cli
 from experiments.provenance import provenance, provenance_markdown
 from rmjax.errors import EXIT_USER_ERROR
-from rmjax.fileio import atomic_write_json, atomic_write_text
+from rmjax.fileio import atomic_write_json, atomic_write_text, read_json_lines
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEBUG_SET = os.path.normpath(os.path.join(HERE, "..", "..", "shared", "data", "bridge_debug", "bridge_dataset", "1.0.0"))
@@ -121,8 +121,7 @@ def headline(out: str) -> dict:
         h["bridge_debug"] = {"episodes": s["episodes"], "steps": s["steps"]}
     if (m := load("prefs", "manifest-p00000-of-00001.json")):
         h["train_comparisons"] = sum(e["comparisons"] for e in m["shards"])
-    if os.path.exists(os.path.join(out, "verifier", "metrics.jsonl")):
-        rows = [json.loads(line) for line in open(os.path.join(out, "verifier", "metrics.jsonl"))]
+    if (rows := read_json_lines(os.path.join(out, "verifier", "metrics.jsonl"))):
         evals = [r for r in rows if any(k.startswith("eval") for k in r)]
         if evals:
             h["verifier_heldout"] = {k: v for k, v in evals[-1].items() if k.startswith("eval") or k == "step"}

@@ -91,8 +91,13 @@ class SweepConfig:
             raise ConfigError(f"unknown samplers {bad}; choose from {SAMPLERS}")
         if not self.policies and set(self.samplers) - {"random"}:
             raise ConfigError("the policy and gaussian samplers need --policy RUN (one or more)")
-        if self.tuples < 2 or self.max_samples < 1 or self.chunk < 1 or self.batch < 1:
-            raise ConfigError("need tuples >= 2, max_samples >= 1, chunk >= 1, batch >= 1")
+        # Checked before sampling: a power law needs two sample counts, and intervals a resample.
+        if self.tuples < 2 or self.max_samples < 2 or self.chunk < 1 or self.batch < 1 or self.bootstrap < 1:
+            raise ConfigError(f"need tuples >= 2, max_samples >= 2, chunk >= 1, batch >= 1, bootstrap >= 1; got "
+                              f"{self.tuples}, {self.max_samples}, {self.chunk}, {self.batch}, {self.bootstrap}")
+        if self.temperature < 0 or self.gaussian_base < 2:
+            raise ConfigError(f"need temperature >= 0 and gaussian_base >= 2, got {self.temperature} and "
+                              f"{self.gaussian_base}")
 
 
 def error_fn(sampler: Sampler, stats: ActionStats, chunk: int, temperature: float):

@@ -76,6 +76,11 @@ def read_json_lines(path: str) -> list[dict]:
 
 def truncate_json_lines(path: str, last_step: int) -> None:
     """Keep the records of `path` with `step <= last_step` (a resumed run logs the later ones again)."""
-    if os.path.exists(path):
-        rows = [r for r in read_json_lines(path) if r["step"] <= last_step]
-        atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in rows))
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        text = f.read()
+    rows = [r for r in read_json_lines(path) if r["step"] <= last_step]
+    kept = "".join(json.dumps(r) + "\n" for r in rows)
+    if kept != text:  # left alone (not even touched) when there is nothing to drop
+        atomic_write_text(path, kept)

@@ -180,6 +180,10 @@ class Env:
             return mjx.step(m, d.replace(ctrl=jnp.concatenate([q, fingers[None]])))
 
         d = jax.lax.fori_loop(0, cfg.substeps, substep, s.data)
+        # mjx.step computes positions before it integrates, so its xpos, site and camera poses are a
+        # substep behind qpos; refresh them, so the image, the EEF state and the success check all
+        # describe the state returned (about 0.5 mm and 60 of 8k pixels apart otherwise).
+        d = mjx.camlight(m, mjx.kinematics(m, d))
         return EnvState(d, pos, mat, q_new, g, s.t + 1)
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:

@@ -17,7 +17,7 @@ import jax
 import numpy as np
 
 from rmjax.errors import ConfigError, DataError
-from data_pipeline.rlds_writer import bridge_features, make_episode, write_rlds
+from data_pipeline.rlds_writer import BRIDGE_VIEWS, bridge_features, make_episode, write_rlds
 from sim_mjx import expert as expert_lib
 from sim_mjx import tasks as tasks_lib
 from sim_mjx.env import make_env
@@ -71,9 +71,9 @@ def export_demos(tasks: Sequence[str], episodes: int, out: str, image_size: int 
     unknown = [t for t in tasks if t not in tasks_lib.TASKS]
     if unknown:
         raise ConfigError(f"unknown tasks {unknown}; choose from {sorted(tasks_lib.TASKS)} or 'all'")
-    if episodes < 1 or val_episodes < 0 or image_size < 8:
-        raise ConfigError(f"need episodes >= 1, val episodes >= 0 and image_size >= 8, got {episodes}, "
-                          f"{val_episodes} and {image_size}")
+    if episodes < 1 or val_episodes < 0 or image_size < 8 or batch_size < 1:
+        raise ConfigError(f"need episodes >= 1, val episodes >= 0, image_size >= 8 and batch_size >= 1, got "
+                          f"{episodes}, {val_episodes}, {image_size} and {batch_size}")
     splits: dict[str, list] = {"train": [], "val": []}
     for i, task in enumerate(tasks):
         # The full batch even when fewer episodes are wanted: one compiled program per batch size, shared
@@ -84,4 +84,5 @@ def export_demos(tasks: Sequence[str], episodes: int, out: str, image_size: int 
         splits["val"] += got[episodes:]
     if not val_episodes:
         del splits["val"]
-    return write_rlds(out, splits, bridge_features((image_size, image_size)))
+    # All four Bridge views, as loaders that ask for a secondary camera expect; only image_0 is rendered.
+    return write_rlds(out, splits, bridge_features((image_size, image_size), image_keys=BRIDGE_VIEWS))

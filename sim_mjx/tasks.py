@@ -133,14 +133,18 @@ def is_success(task: Task, src_pos, src_linvel, tgt_pos, gripper_open):
 
     The source counts as placed when its centre lies within the target's xy footprint plus `margin`
     (targets keep yaw 0, so the footprint is axis-aligned), it rests on the support surface or inside
-    the container (centre height within 1.5 cm of its resting height there), it has come to rest
-    (speed < 5 cm/s), and the gripper has let go (opening above half), so holding it over the target
-    does not count.
+    the container (centre height within 1.5 cm of its resting height there, and more than half the
+    support's height above where it would rest on the table), it has come to rest (speed < 5 cm/s),
+    and the gripper has let go (opening above half), so holding it over the target does not count.
+
+    The second height test is what tells "on the towel" from "on the table beside it": the towel is
+    4 mm thick, well inside the 1.5 cm tolerance, and the xy margin reaches past its edge.
     """
     rel = src_pos[:, :2] - tgt_pos[:, :2]
     ext = jnp.asarray(task.target.half_extent_xy) + task.margin
     inside_xy = jnp.all(jnp.abs(rel) <= ext, axis=-1)
-    rest_height = tgt_pos[:, 2] + task.target.support_z + task.source.rest_z
-    resting = jnp.abs(src_pos[:, 2] - rest_height) < 0.015
+    table_height = tgt_pos[:, 2] + task.source.rest_z  # the target's origin sits on the table
+    resting = jnp.abs(src_pos[:, 2] - (table_height + task.target.support_z)) < 0.015
+    raised = src_pos[:, 2] - table_height > 0.5 * task.target.support_z
     still = jnp.linalg.norm(src_linvel, axis=-1) < 0.05
-    return inside_xy & resting & still & (gripper_open > 0.5)
+    return inside_xy & resting & raised & still & (gripper_open > 0.5)

@@ -24,7 +24,11 @@ def test_wilson_interval_by_hand():
                                          ({"selectors": ("oracle",)}, "unknown selectors"),
                                          ({"lookahead": 0}, "lookahead"),
                                          ({"selectors": ("robomonkey",)}, "need --verifier"),
-                                         ({"num_candidates": 0}, "k-candidates")])
+                                         ({"num_candidates": 0}, "k-candidates"),
+                                         ({"tasks": ()}, "at least one task"),
+                                         ({"selectors": ()}, "one selector"),
+                                         ({"horizon": -5}, "horizon >= 1"),
+                                         ({"horizon": 0}, "horizon >= 1")])
 def test_bad_eval_config_fails_before_any_compile(kw, message):
     base = dict(tasks=("put_carrot_on_plate",), policy="P", selectors=("greedy",))
     base.update(kw)

@@ -51,6 +51,11 @@ def test_two_sizes_end_to_end(tmp_path, capsys):
     assert [p["heldout"] for p in again["points"]] == [p["heldout"] for p in result["points"]]
     assert all(os.path.getmtime(os.path.join(r, "metrics.jsonl")) == t for r, t in mtimes.items())
 
+    # The same OUT with other preferences would report the old verifiers as the new ones: refused.
+    other = make_prefs(str(tmp_path / "other"), groups=16, seed=5)
+    assert data_scaling.main([other if a == prefs else a for a in argv]) == 2
+    assert "use a new --out" in capsys.readouterr().err
+
 
 def test_bad_input_is_exit_2(tmp_path, capsys):
     prefs = make_prefs(str(tmp_path / "prefs"), groups=2)
@@ -62,4 +67,7 @@ def test_bad_input_is_exit_2(tmp_path, capsys):
     assert data_scaling.main(["--prefs", prefs, "--heldout", prefs, "--sim-envs", "2",
                               "--out", str(tmp_path / "o")]) == 2
     assert "needs --policy" in capsys.readouterr().err
+    assert data_scaling.main(["--prefs", prefs, "--heldout", prefs, "--heldout-groups", "-1",
+                              "--out", str(tmp_path / "o")]) == 2
+    assert "--heldout-groups must be >= 0" in capsys.readouterr().err
     assert not np.any([os.path.exists(tmp_path / "o" / "data_scaling.json")])

@@ -107,6 +107,16 @@ def test_success_rule():
     assert tasks.is_success(task, src, vel, tgt, opening).tolist() == [True, False, False, False, False]
 
 
+def test_success_rule_tells_the_towel_from_the_table_beside_it():
+    # The towel is 4 mm thick and the xy margin reaches 1 cm past its edge: a spoon lying on the table
+    # 8 mm outside the edge is within both the footprint + margin and the 1.5 cm height tolerance.
+    task = tasks.get_task("put_spoon_on_towel")
+    tgt = jnp.array([[0.3, -0.1, 0.0]] * 2)
+    on_towel, on_table = task.target.support_z + task.source.rest_z, task.source.rest_z
+    src = jnp.array([[0.3 + 0.055, -0.1, on_towel], [0.3 + 0.068, -0.1, on_table]])
+    assert tasks.is_success(task, src, jnp.zeros((2, 3)), tgt, jnp.ones(2)).tolist() == [True, False]
+
+
 # ---- env -----------------------------------------------------------------------------------------
 
 
@@ -143,6 +153,14 @@ def test_step_shapes_and_determinism(env, state0):
     np.testing.assert_allclose(s1.target_pos - state0.target_pos,
                                np.tile([0.01, -0.01, -0.02], (B, 1)), atol=1e-6)
     assert env.jit.success(s1).shape == (B,)
+    # Positions describe the qpos returned, not the substep before it (what CPU MuJoCo's forward
+    # kinematics gives for that qpos), so image, EEF state and success check see the same state.
+    m = scene.build_model(TASK)
+    d = mujoco.MjData(m)
+    d.qpos[:], d.mocap_pos[:] = np.asarray(s1.data.qpos[0]), np.asarray(s1.data.mocap_pos[0])
+    mujoco.mj_kinematics(m, d)
+    np.testing.assert_allclose(np.asarray(s1.data.xpos[0]), d.xpos, atol=2e-5)
+    np.testing.assert_allclose(np.asarray(s1.data.site_xpos[0]), d.site_xpos, atol=2e-5)
 
 
 def test_physics_jit_agrees_with_the_default_compile(env, state0):

@@ -18,6 +18,7 @@ def test_demos_export_and_read_back(tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert summary["episodes"] == 2 and summary["steps"] == 80 and summary["skipped_episodes"] == 0
     assert summary["image_shape"] == [64, 64, 3] and summary["instructions"] == 1
+    assert summary["image_keys"] == ["image_0", "image_1", "image_2", "image_3"]  # as Bridge: views 1-3 zeros
     assert summary["truncated_episodes"] == 0  # demos end with is_last
     q01, q99 = np.array(summary["action_stats"]["q01"]), np.array(summary["action_stats"]["q99"])
     assert np.all(q01 <= q99) and summary["action_stats"]["max"][6] == 1.0
@@ -30,3 +31,10 @@ def test_demos_export_and_read_back(tmp_path, capsys):
     assert cli.main(["data", "inspect", str(out), "--split", "val", "--compact", "--no-progress"]) == 0
     held = json.loads(capsys.readouterr().out)
     assert held["episodes"] == 1 and held["steps"] == 40  # the third success of the same rollouts
+
+
+def test_demos_bad_batch_size_is_exit_2(tmp_path, capsys):
+    # A batch of 0 once looped for ever (no attempt ever counted).
+    assert cli.main(["sim", "demos", "--task", "put_carrot_on_plate", "--episodes", "1", "--batch-size", "0",
+                     "--out", str(tmp_path / "d"), "--no-progress"]) == 2
+    assert "batch_size >= 1" in capsys.readouterr().err
