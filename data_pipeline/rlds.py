@@ -13,11 +13,11 @@ Decisions on real-data quirks (each has a test):
 - Optional features (`language_embedding`, other cameras, `reward`, metadata) may be absent.
 - Any image size is accepted; the consumer's `image_size` decides the output resolution.
 - An episode of length 1 is a valid episode with one tuple; an episode of length 0 is bad.
-- Bad records (non-finite action/state, empty instruction, empty episode, merged episodes) stop
-  the run (`on_bad="error"`) or skip the whole episode and count it (`on_bad="skip"`). A schema
-  problem (a required feature missing, or an action/state spec other than (7,)) concerns every
-  episode and always stops the run. (tfds cannot store steps with an open shape, so a wrongly
-  shaped action always shows in the spec; the per-episode shape check is a guard for other writers.)
+- Bad records (non-finite action/state, a step list of the wrong length, an image that is neither
+  JPEG nor PNG, empty instruction, empty episode, merged episodes) stop the run (`on_bad="error"`)
+  or skip the whole episode and count it (`on_bad="skip"`). A schema problem (a required feature
+  missing, or an action/state spec other than (7,)) concerns every episode, and a file that cannot
+  be read (truncated, missing) every episode after the damage: both always stop the run.
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ REQUIRED_STEP_FEATURES = {
     "is_last": ((), "scalar"),
 }
 _MAX_EPISODE_LEN = 1 << 20
+_IMAGE_SIGNATURES = (b"\xff\xd8\xff", b"\x89PNG\r\n\x1a\n")  # JPEG, PNG
 
 
 @dataclasses.dataclass(frozen=True)
@@ -257,7 +258,10 @@ def _tf_episodes(builder, cfg: ReaderConfig, schema: Schema, slice_index: int, s
         ds = ds.concatenate(piece)
     all_specs = builder.info.features.tf_example_spec
     fields = {**_STEP_FIELDS, "image": f"observation/{schema.image_key}"}
-    spec = {f"steps/{name}": all_specs[f"steps/{name}"] for name in fields.values()}
+    # Parsed as flat lists, not [T, 7]: a record with a wrong number of values would otherwise fail
+    # inside tf.data, for the whole read; `_check_episode` then reports it for its episode.
+    spec = {f"steps/{name}": tf.io.FixedLenSequenceFeature((), all_specs[f"steps/{name}"].dtype, allow_missing=True)
+            for name in fields.values()}
 
     def parse(index, record):
         parsed = tf.io.parse_single_example(record, spec)
@@ -272,21 +276,26 @@ def _check_episode(steps: dict, index: int, cfg: ReaderConfig, source: str) -> E
     n = len(steps["is_first"])
     if n == 0:
         raise DataError("empty episode (0 steps)", feature="steps", **where)
+    per_step = {"state": ACTION_DIM, "action": ACTION_DIM}  # values per step; 1 for the others
     for key, value in steps.items():
-        if len(value) != n:  # every step field is stored as its own list in the record
+        if len(value) != n * per_step.get(key, 1):  # every step field is stored as its own flat list
             feature = _STEP_FIELDS.get(key, f"observation/{cfg.image_key}")
-            raise DataError(f"{len(value)} values for {n} steps", feature=feature, **where)
+            unit = f" x {per_step[key]}" if key in per_step else ""
+            raise DataError(f"{len(value)} values for {n} steps{unit}", feature=feature, **where)
     arrays = {}
     for name, key in (("observation/state", "state"), ("action", "action")):
-        value = np.asarray(steps[key])
-        if value.ndim != 2 or value.shape[1] != ACTION_DIM:
-            raise DataError(f"wrong shape {tuple(value.shape[1:])}, expected ({ACTION_DIM},)",
-                            feature=name, step=0, **where)
+        value = np.asarray(steps[key]).reshape(n, ACTION_DIM)
         bad = ~np.isfinite(value)
         if bad.any():
             t, d = map(int, np.argwhere(bad)[0])
             raise DataError(f"non-finite value ({value[t, d]}) at dim {d}", feature=name, step=t, **where)
         arrays[key] = value.astype(np.float32, copy=False)
+    for t, image in enumerate(steps["image"]):
+        # The bytes are decoded later, by the loader; a record that is no image at all is found here,
+        # where it can be skipped, from its first bytes (a full decode would double the read time).
+        if not bytes(image[:8]).startswith(_IMAGE_SIGNATURES):
+            raise DataError(f"not a JPEG or PNG image ({len(image)} bytes, starting {bytes(image[:4])!r})",
+                            feature=f"observation/{cfg.image_key}", step=t, **where)
     instructions = [s.decode("utf-8", errors="replace").strip() for s in steps["instruction"]]
     for t, text in enumerate(instructions):
         if not text:
@@ -333,8 +342,22 @@ def iter_episodes(cfg: ReaderConfig, skips: SkipCounter | None = None,
     index, count = cfg.processes()
     source = cfg.data_dir
 
+    def records():
+        it, ep_index = _tf_episodes(builder, cfg, schema, index, count).as_numpy_iterator(), None
+        while True:
+            try:
+                ep_index, steps = next(it)
+            except StopIteration:
+                return
+            except tf.errors.OpError as e:  # a damaged or missing file: nothing after it can be read
+                after = "the start of the slice" if ep_index is None else f"episode {int(ep_index)}"
+                raise DataError(f"cannot read the records after {after} ({type(e).__name__}: "
+                                f"{e.message.splitlines()[0][:200]}); re-download or re-export the dataset",
+                                source=source, split=cfg.split) from None
+            yield ep_index, steps
+
     def checked():
-        for ep_index, steps in _tf_episodes(builder, cfg, schema, index, count).as_numpy_iterator():
+        for ep_index, steps in records():
             try:
                 yield _check_episode(steps, int(ep_index), cfg, source)
             except DataError as err:

@@ -2,6 +2,7 @@
 
 import dataclasses
 import io
+import os
 
 import numpy as np
 import pytest
@@ -247,6 +248,62 @@ def test_reader_raises_before_yielding_any_of_a_bad_episode(bad):
     kept = [t.episode_index for t in rlds.iter_tuples(config(path, shuffle=False, on_bad="skip"), BRIDGE_V2_STATS,
                                                      skips)]
     assert sorted(set(kept)) == [0, 2] and skips.episodes == 1
+
+
+def _edited_copy(tmp_path, name, edit):
+    """Three good episodes written by tfds, then episode 1's record edited at the protobuf level
+    (`edit(features)`), as another writer or a damaged copy could leave it."""
+    import glob
+
+    from data_pipeline.tf_cpu import tf
+
+    rng = np.random.default_rng(3)
+    path = write_rlds(str(tmp_path / name), {"train": [episode(rng, 3, episode_id=i) for i in range(3)]},
+                      bridge_features((16, 16)))
+    (tfrecord,) = glob.glob(f"{path}/*train.tfrecord*")
+    records = [r.numpy() for r in tf.data.TFRecordDataset(tfrecord)]
+    example = tf.train.Example.FromString(records[1])
+    edit(example.features.feature)
+    records[1] = example.SerializeToString()
+    with tf.io.TFRecordWriter(tfrecord) as w:
+        for r in records:
+            w.write(r)
+    return path, tfrecord
+
+
+def _set_list(feature, values):
+    kind = feature.WhichOneof("kind")
+    getattr(feature, kind).ClearField("value")
+    getattr(feature, kind).value.extend(values)
+
+
+@pytest.mark.parametrize("name, edit, feature, message", [
+    ("action_20_values", lambda f: _set_list(f["steps/action"], list(f["steps/action"].float_list.value)[:-1]),
+     "action", "20 values for 3 steps x 7"),
+    ("not_an_image", lambda f: _set_list(f["steps/observation/image_0"],
+                                         [b"not a jpeg"] + list(f["steps/observation/image_0"].bytes_list.value)[1:]),
+     "observation/image_0", "not a JPEG or PNG image"),
+])
+def test_malformed_record_names_its_episode_and_can_be_skipped(tmp_path, capsys, name, edit, feature, message):
+    # Both once escaped as a TensorFlow traceback (exit 1), or passed every check until training.
+    path, _ = _edited_copy(tmp_path, name, edit)
+    assert cli.main(["data", "inspect", path, "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "episode=1" in err and f"feature={feature}" in err
+    assert cli.main(["data", "inspect", path, "--on-bad", "skip", "--no-progress", "--compact"]) == 0
+    import json
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["episodes"] == 2 and summary["skipped_episodes"] == 1
+
+
+def test_truncated_file_is_a_clear_error(tmp_path, capsys):
+    path, tfrecord = _edited_copy(tmp_path, "trunc", lambda f: None)
+    with open(tfrecord, "r+b") as f:
+        f.truncate(os.path.getsize(tfrecord) - 100)
+    for on_bad in ("error", "skip"):
+        assert cli.main(["data", "inspect", path, "--on-bad", on_bad, "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert "cannot read the records after episode 1" in err and "DataLossError" in err, err
 
 
 @pytest.mark.parametrize("kw, match", [({"on_bad": "ignore"}, "on_bad"), ({"image_size": (0, 8)}, "image_size"),
