@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import json
 import os
 import sys
 from typing import Callable, Iterator
@@ -26,14 +25,14 @@ from tqdm import tqdm
 
 from rmjax.actions import ActionStats
 from rmjax.errors import ConfigError, DataError
-from rmjax.fileio import atomic_write_json
+from rmjax.fileio import atomic_write_json, read_json
 from rmjax.instructions import DEFAULT_MAX_LEN, encode_instructions
 from rmjax.samplers import Sampler
 from data_pipeline import shards
 from data_pipeline.images import decode_images
 from data_pipeline.preferences import comparison_counts, make_clusterer
 from data_pipeline.rlds import ReaderConfig, StepTuple, iter_tuples, open_builder
-from data_pipeline.stats import load_or_compute_stats
+from data_pipeline.stats import dataset_identity, load_or_compute_stats
 
 SAMPLER_CHOICES = ("policy", "gaussian", "random")
 
@@ -45,6 +44,10 @@ class PrefsConfig:
     data_dir: str
     policy: str  # a policy run directory, or "random" for the policy-free sampler
     split: str = "train"
+    # Actions of every split are normalized (NRMSE labels, k-means, the random box) with the
+    # training split's statistics, as OpenVLA's are: a held-out set labelled with its own would
+    # rank some pairs the other way.
+    stats_split: str = "train"
     image_key: str = "image_0"
     on_bad: str = "error"
     sampler: str = "policy"  # policy samples | Gaussian fitted on gaussian_base policy samples | random
@@ -88,14 +91,16 @@ class PrefsConfig:
                             seed=self.seed, process_index=process_index, process_count=self.num_processes)
 
 
+DATASET_FILE = "dataset.json"  # the input's identity (data_pipeline.stats.dataset_identity), checked on resume
+
+
 def check_config(cfg: PrefsConfig, out: str) -> bool:
     """True if OUT/config.json exists and equals `cfg`, False if absent; a different one is an error
     (no silent mixing of two configs in one folder)."""
     path = os.path.join(out, "config.json")
     if not os.path.exists(path):
         return False
-    with open(path) as f:
-        existing = json.load(f)
+    existing = read_json(path, "use a new --out")
     wanted = cfg.to_dict()
     if existing != wanted:
         diff = sorted(k for k in set(existing) | set(wanted) if existing.get(k) != wanted.get(k))
@@ -222,10 +227,19 @@ def generate(cfg: PrefsConfig, out: str, process_index: int, make_sampler: Calla
         raise ConfigError(f"policy run {cfg.policy!r} does not exist (train one with 'rmjax policy train')")
     resuming = check_config(cfg, out)
     reader = cfg.reader(process_index)
-    stats = load_or_compute_stats(reader, out)
+    stats_reader = dataclasses.replace(reader, split=cfg.stats_split)
+    identity = {"split": dataset_identity(reader), "stats_split": dataset_identity(stats_reader)}
+    identity_path = os.path.join(out, DATASET_FILE)
+    if resuming and os.path.exists(identity_path) and read_json(identity_path, "use a new --out") != identity:
+        raise ConfigError(f"the dataset at {cfg.data_dir} changed since {out} was started (files, sizes or "
+                          f"contents differ from {identity_path}); its shards would mix two datasets: "
+                          f"use a new --out")
+    stats = load_or_compute_stats(stats_reader, out, identity["stats_split"])
     sampler = make_sampler(stats)  # a bad checkpoint fails here, before config or shards are written
     if not resuming:
         atomic_write_json(os.path.join(out, "config.json"), cfg.to_dict())
+    if not os.path.exists(identity_path):
+        atomic_write_json(identity_path, identity)
     # The loader tokenizes actions with the dataset's statistics; it reads them from here.
     atomic_write_json(os.path.join(out, shards.STATS_FILE), stats.to_dict())
     mpath = shards.manifest_path(out, process_index, cfg.num_processes)
@@ -263,8 +277,7 @@ def summarize_prefs(out: str) -> dict:
     path = os.path.join(out, "config.json")
     if not os.path.exists(path):
         raise ConfigError(f"{out!r} is not a preference folder (no config.json)")
-    with open(path) as f:
-        cfg = json.load(f)
+    cfg = read_json(path, "not written by 'rmjax prefs generate' as it stands")
     manifests = shards.all_manifests(out)
     entries = [s for m in manifests for s in m["shards"]]
     valid = sum(s["valid_actions"] for s in entries)

@@ -18,7 +18,6 @@ the next batch.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 
 import grain
@@ -27,6 +26,7 @@ import numpy as np
 from rmjax import actions
 from rmjax.actions import ActionStats
 from rmjax.errors import ConfigError
+from rmjax.fileio import read_json
 from data_pipeline import shards
 from data_pipeline.images import decode_image
 
@@ -78,8 +78,7 @@ def load_stats(prefs_dir: str) -> ActionStats:
     path = os.path.join(prefs_dir, shards.STATS_FILE)
     if not os.path.exists(path):
         raise ConfigError(f"{prefs_dir!r} has no {shards.STATS_FILE}; is it a folder written by 'rmjax prefs generate'?")
-    with open(path) as f:
-        return ActionStats.from_dict(json.load(f))
+    return ActionStats.from_dict(read_json(path, "written by 'rmjax prefs generate'; regenerate the folder"))
 
 
 def make_loader(cfg: LoaderConfig) -> grain.DataLoader:

@@ -35,7 +35,7 @@ from data_pipeline import shards
 from experiments.provenance import provenance, provenance_markdown
 from experiments.scaling_law import save_figure, style_axes
 from rmjax.errors import EXIT_USER_ERROR, ConfigError, DataError, UserError
-from rmjax.fileio import atomic_write_json, atomic_write_text, read_json_lines
+from rmjax.fileio import atomic_write_json, atomic_write_text, read_json, read_json_lines
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,14 +99,6 @@ def _group_order(prefs: str, seed: int) -> tuple[list[bytes], np.ndarray]:
     return records, counts
 
 
-def _read_json(path: str) -> dict:
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
-        raise ConfigError(f"cannot read {path} ({e})") from None
-
-
 def write_subset(prefs: str, out: str, records: list[bytes], counts: np.ndarray, budget: int) -> dict:
     """The shortest prefix of `records` with >= `budget` comparisons (all of them if fewer), as a
     preference folder `out` the loader reads: one shard, its manifest, stats.json and config.json."""
@@ -123,7 +115,7 @@ def write_subset(prefs: str, out: str, records: list[bytes], counts: np.ndarray,
     manifest_path = shards.manifest_path(out, 0, 1)
     if os.path.exists(manifest_path):
         existing = shards.load_manifest(manifest_path)
-        old = _read_json(os.path.join(out, "config.json"))
+        old = read_json(os.path.join(out, "config.json"))
         if {k: old.get(k) for k in source} != source:
             raise ConfigError(f"{out} holds a subset of {old.get('subset_of')!r} with other records than this "
                               f"command selects from {prefs!r} (other --prefs or --seed?); use a new --out")
@@ -136,7 +128,7 @@ def write_subset(prefs: str, out: str, records: list[bytes], counts: np.ndarray,
     errs = np.concatenate([g["nrmse"][g["valid"]] for g in groups])
     ties = sum(int(g["valid"].sum()) * (int(g["valid"].sum()) - 1) // 2 for g in groups) - summary["comparisons"]
     shutil.copyfile(os.path.join(prefs, shards.STATS_FILE), os.path.join(out, shards.STATS_FILE))
-    atomic_write_json(os.path.join(out, "config.json"), dict(_read_json(os.path.join(prefs, "config.json")),
+    atomic_write_json(os.path.join(out, "config.json"), dict(read_json(os.path.join(prefs, "config.json")),
                                                             **source, comparison_budget=budget))
     shards.save_manifest(manifest_path, {
         "process_index": 0, "num_processes": 1, "complete": True,

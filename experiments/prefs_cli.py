@@ -15,8 +15,8 @@ def _cmd_prefs_generate(args: argparse.Namespace) -> int:
 
         jax.distributed.initialize()
         process_index, num_processes = jax.process_index(), jax.process_count()
-    cfg = PrefsConfig(data_dir=args.data_dir, policy=args.policy, split=args.split, image_key=args.image_key,
-                      on_bad=args.on_bad, sampler=args.sampler, n=args.n, k=args.k, temperature=args.temperature,
+    cfg = PrefsConfig(data_dir=args.data_dir, policy=args.policy, split=args.split, stats_split=args.stats_split,
+                      image_key=args.image_key, on_bad=args.on_bad, sampler=args.sampler, n=args.n, k=args.k, temperature=args.temperature,
                       gaussian_base=args.gaussian_base, seed=args.seed, groups_per_shard=args.groups_per_shard,
                       batch_size=args.batch_size, kmeans_iters=args.kmeans_iters, num_processes=num_processes)
     from rmjax.policy_io import make_sampler
@@ -65,6 +65,9 @@ def register(groups) -> None:
     gen.add_argument("--gaussian-base", type=int, default=4, help="policy samples the Gaussian is fitted on")
     gen.add_argument("--seed", type=int, default=0, help="seed for the data order and all sampling")
     gen.add_argument("--split", default="train", help="dataset split")
+    gen.add_argument("--stats-split", default="train",
+                     help="split whose action statistics (q01/q99) normalize the actions: the training split, "
+                          "so held-out labels rank pairs as training ones do")
     gen.add_argument("--image-key", default="image_0", help="observation key of the primary camera")
     gen.add_argument("--on-bad", choices=("error", "skip"), default="error", help="malformed episodes: stop or skip")
     gen.add_argument("--groups-per-shard", type=int, default=1024, help="groups in one shard file")

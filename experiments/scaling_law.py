@@ -84,6 +84,7 @@ class SweepConfig:
     bootstrap: int = 1000
     seed: int = 0
     split: str = "train"
+    stats_split: str = "train"  # NRMSE normalizes with the training split's statistics, as OpenVLA's
 
     def __post_init__(self):
         bad = [s for s in self.samplers if s not in SAMPLERS]
@@ -256,7 +257,7 @@ def main_sweep(cfg: SweepConfig, out: str, make_sampler, image_size_of, progress
     os.makedirs(out, exist_ok=True)
     atomic_write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
     reader = ReaderConfig(data_dir=cfg.data_dir, split=cfg.split, seed=cfg.seed, process_index=0, process_count=1)
-    stats = load_or_compute_stats(reader, out)
+    stats = load_or_compute_stats(dataclasses.replace(reader, split=cfg.stats_split), out)
     picked = select_tuples(iter_episodes(reader), cfg.tuples, cfg.seed)
     tuples = [list(episode_tuples(ep, stats, (1, 1)))[step] for ep, step in picked]
     if len(tuples) < 2:

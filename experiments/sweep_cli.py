@@ -17,7 +17,8 @@ def _cmd_sweep_scaling(args: argparse.Namespace) -> int:
     cfg = SweepConfig(data_dir=os.path.abspath(args.data_dir), policies=tuple(os.path.abspath(p) for p in args.policy),
                       samplers=tuple(s.strip() for s in args.samplers.split(",") if s.strip()), tuples=args.tuples,
                       max_samples=args.max_samples, temperature=args.temperature, gaussian_base=args.gaussian_base,
-                      chunk=args.chunk, batch=args.batch, bootstrap=args.bootstrap, seed=args.seed, split=args.split)
+                      chunk=args.chunk, batch=args.batch, bootstrap=args.bootstrap, seed=args.seed, split=args.split,
+                      stats_split=args.stats_split)
 
     def make_sampler(name, policy, stats):
         return policy_io.make_sampler(name, policy, stats, cfg.gaussian_base)
@@ -74,6 +75,8 @@ def register(groups) -> None:
     sc.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the intervals")
     sc.add_argument("--seed", type=int, default=0, help="seed for tuple choice and sampling")
     sc.add_argument("--split", default="train", help="dataset split")
+    sc.add_argument("--stats-split", default="train",
+                    help="split whose action statistics normalize NRMSE (the training split, as OpenVLA's)")
     sc.add_argument("--out", required=True, help="output folder")
     sc.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
     sc.set_defaults(func=_cmd_sweep_scaling)

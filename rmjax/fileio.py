@@ -11,6 +11,8 @@ import os
 import tempfile
 from typing import Any
 
+from rmjax.errors import ConfigError
+
 
 def atomic_write_bytes(path: str, data: bytes) -> None:
     """Write `data` to `path` through a temporary file in the same folder and an atomic rename."""
@@ -35,6 +37,18 @@ def atomic_write_text(path: str, text: str) -> None:
 
 def atomic_write_json(path: str, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def read_json(path: str, what: str = "") -> Any:
+    """The JSON document at `path`; a missing or unparsable file is a ConfigError naming it
+    (`what` says what the file is, to tell the person what to fix)."""
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{path} does not exist{f' ({what})' if what else ''}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ConfigError(f"{path} cannot be read as JSON ({e}){f'; {what}' if what else ''}") from None
 
 
 def atomic_write_figure(fig, path: str, dpi: int | None = None) -> None:

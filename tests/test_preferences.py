@@ -20,6 +20,7 @@ from data_pipeline.loader import LoaderConfig, make_loader
 from data_pipeline.rlds_writer import bridge_features, make_episode, write_rlds
 from experiments import cli
 from rmjax.actions import BRIDGE_V2_STATS
+from rmjax.errors import ConfigError
 from rmjax.samplers import RandomSampler
 
 V = 32000
@@ -323,3 +324,69 @@ def test_held_out_loader_tokenizes_with_the_training_statistics(debug_prefs, tmp
 
     trained = next(iter(make_loader(LoaderConfig(str(other), stats_dir=debug_prefs, **base))))
     np.testing.assert_array_equal(trained["action_tokens"], encode(trained["actions"], V, load_stats(debug_prefs)))
+
+
+def _small_dataset(path, scale=1.0, seed=0, splits=("train",)):
+    rng = np.random.default_rng(seed)
+    out = {}
+    for j, split in enumerate(splits):
+        out[split] = [make_episode(images={"image_0": rng.integers(0, 255, (4, 8, 8, 3), dtype=np.uint8)},
+                                   states=rng.normal(size=(4, 7)),
+                                   actions=np.c_[rng.normal(0, 0.01 * scale * (1 + j), size=(4, 6)), np.ones(4)],
+                                   instruction="task") for _ in range(6)]
+    return write_rlds(path, out, bridge_features((8, 8)), overwrite=True)
+
+
+def test_resume_after_the_dataset_changed_is_refused(tmp_path):
+    # Same files, same sizes, other actions: once resumed silently, with stale statistics, old
+    # shards next to new ones.
+    data = _small_dataset(str(tmp_path / "d"))
+    out = str(tmp_path / "prefs")
+    cfg = _prefs_cfg(data, groups_per_shard=8)
+    generate(cfg, out, 0, _random)
+    mpath = shards.manifest_path(out, 0, 1)
+    manifest = shards.load_manifest(mpath)
+    manifest["shards"], manifest["complete"] = manifest["shards"][:1], False
+    shards.save_manifest(mpath, manifest)
+    _small_dataset(str(tmp_path / "d"), scale=2.0)
+    with pytest.raises(ConfigError, match="changed since"):
+        generate(cfg, out, 0, _random)
+    # A new folder over the changed data computes fresh statistics (no stale cache under the same name).
+    from data_pipeline.stats import compute_action_stats, load_or_compute_stats
+    reader = cfg.reader(0)
+    assert load_or_compute_stats(reader, out).to_dict() == compute_action_stats(reader).to_dict()
+
+
+def test_held_out_split_is_labelled_with_the_training_statistics(tmp_path):
+    data = _small_dataset(str(tmp_path / "d"), splits=("train", "val"))  # val's actions spread twice as wide
+    out = str(tmp_path / "prefs_val")
+    generate(_prefs_cfg(data, split="val", groups_per_shard=8), out, 0, _random)
+    from data_pipeline.stats import compute_action_stats
+    train = compute_action_stats(_prefs_cfg(data).reader(0)).to_dict()
+    val = compute_action_stats(_prefs_cfg(data, split="val").reader(0)).to_dict()
+    assert train != val
+    assert json.load(open(os.path.join(out, shards.STATS_FILE))) == json.loads(json.dumps(train))
+
+
+def test_unknown_split_is_exit_2(tmp_path, capsys):
+    data = _small_dataset(str(tmp_path / "d"))
+    assert cli.main(["prefs", "generate", "--data-dir", data, "--policy", "random", "--split", "nope",
+                     "--out", str(tmp_path / "o")]) == 2
+    assert "no split 'nope'" in capsys.readouterr().err
+    assert cli.main(["prefs", "generate", "--data-dir", data, "--policy", "random", "--stats-split", "nope",
+                     "--out", str(tmp_path / "o")]) == 2
+    assert "no split 'nope'" in capsys.readouterr().err
+    from data_pipeline.rlds import ReaderConfig
+    from data_pipeline.stats import load_or_compute_stats
+    with pytest.raises(ConfigError, match="no split 'nope'"):  # the path `policy train` and sweeps take
+        load_or_compute_stats(ReaderConfig(data, split="nope"), str(tmp_path / "c"))
+
+
+def test_corrupt_config_is_exit_2(tmp_path, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "config.json").write_text("{")
+    data = _small_dataset(str(tmp_path / "d"))
+    assert cli.main(["prefs", "generate", "--data-dir", data, "--policy", "random", "--out", str(out)]) == 2
+    assert "cannot be read as JSON" in capsys.readouterr().err
+    assert cli.main(["prefs", "inspect", str(out)]) == 2
