@@ -10,7 +10,7 @@ Each batch holds G groups (one state each, K candidate actions) as numpy arrays:
     a_star        float32 [G, 7], state float32 [G, 7]
     instruction   str     [G],   episode int [G],   step int [G]
 
-Records are split per process (grain `ShardByJaxProcess`, or explicit shard options), shuffled
+Records are split per process (contiguous slices: `jax.process_index()`, or explicit options), shuffled
 with a seed, and the iterator's state can be saved and restored, so training resumes at exactly
 the next batch.
 """
@@ -41,6 +41,10 @@ class LoaderConfig:
     shuffle: bool = True
     num_epochs: int | None = 1  # None: repeat forever
     drop_remainder: bool = True
+    # Held-out evaluation: every process yields the same number of batches, ceil(ceil(N / P) / G),
+    # the last ones padded with groups whose slots are all invalid (no pairs), so each group is
+    # scored exactly once and every process runs the same number of (collective) eval steps.
+    pad_last: bool = False
     worker_count: int = 0  # grain worker processes; 0 decodes in the calling process
     process_index: int | None = None  # None: grain's ShardByJaxProcess
     process_count: int | None = None
@@ -54,6 +58,8 @@ class LoaderConfig:
         if (self.process_index is None) != (self.process_count is None):
             raise ConfigError("process_index and process_count must be given together")
         object.__setattr__(self, "image_size", tuple(int(s) for s in self.image_size))
+        if self.pad_last and (self.num_epochs != 1 or self.drop_remainder):
+            raise ConfigError("pad_last is for one pass (num_epochs=1) without drop_remainder")
 
 
 class ParseGroup(grain.transforms.Map):
@@ -88,11 +94,57 @@ def make_loader(cfg: LoaderConfig) -> grain.DataLoader:
         raise ConfigError(f"{cfg.prefs_dir!r} holds no complete preference shards")
     source = grain.sources.ArrayRecordDataSource(paths)
     if cfg.process_index is None:
-        shard_options = grain.sharding.ShardByJaxProcess(drop_remainder=False)
+        import jax
+
+        index, count = jax.process_index(), jax.process_count()
     else:
-        shard_options = grain.sharding.ShardOptions(cfg.process_index, cfg.process_count, drop_remainder=False)
-    sampler = grain.samplers.IndexSampler(len(source), shard_options=shard_options, shuffle=cfg.shuffle,
+        index, count = cfg.process_index, cfg.process_count
+    # Our own contiguous slice rather than grain's shard options: those cut every shard to the
+    # shortest one's length, leaving records unread (2 of 250 over 4 processes).
+    lo, hi = shards.slice_bounds(len(source), index, count)
+    if cfg.pad_last and hi == lo:
+        raise ConfigError(f"{cfg.prefs_dir!r} has {len(source)} groups, fewer than the {count} processes")
+    sampler = grain.samplers.IndexSampler(hi - lo, shard_options=grain.sharding.NoSharding(), shuffle=cfg.shuffle,
                                           num_epochs=cfg.num_epochs, seed=cfg.seed)
     ops = [ParseGroup(cfg.image_size, load_stats(cfg.stats_dir or cfg.prefs_dir), cfg.vocab_size),
            grain.transforms.Batch(cfg.groups_per_batch, drop_remainder=cfg.drop_remainder)]
-    return grain.DataLoader(data_source=source, sampler=sampler, operations=ops, worker_count=cfg.worker_count)
+    loader = grain.DataLoader(data_source=_Slice(source, lo, hi), sampler=sampler, operations=ops,
+                              worker_count=cfg.worker_count)
+    if not cfg.pad_last:
+        return loader
+    per_process = -(-len(source) // count)
+    return _padded(loader, cfg.groups_per_batch, -(-per_process // cfg.groups_per_batch))
+
+
+class _Slice:
+    """Records [lo, hi) of a random-access source, indexed from 0."""
+
+    def __init__(self, source, lo: int, hi: int):
+        self.source, self.lo, self.hi = source, lo, hi
+
+    def __len__(self):
+        return self.hi - self.lo
+
+    def __getitem__(self, i):
+        return self.source[self.lo + i]
+
+    def __repr__(self):  # grain checks a restored iterator's source by its repr
+        return f"_Slice({self.source!r}, lo={self.lo}, hi={self.hi})"
+
+
+def _padded(batches, groups: int, count: int):
+    """Exactly `count` batches of `groups` groups: short or missing ones filled with copies of a
+    real group whose slots are all invalid (they add no pairs, so no metric counts them)."""
+    template = None
+    it = iter(batches)
+    for _ in range(count):
+        batch = next(it, None)
+        if template is None:  # the process's first batch; every process has at least one group
+            template = {k: v[:1] for k, v in batch.items()}
+        n = 0 if batch is None else len(batch["valid"])
+        if n == groups:
+            yield batch
+            continue
+        fill = {k: np.repeat(v, groups - n, axis=0) for k, v in template.items()}
+        fill["valid"] = np.zeros_like(fill["valid"])
+        yield fill if batch is None else {k: np.concatenate([batch[k], fill[k]]) for k in batch}

@@ -33,6 +33,7 @@ import numpy as np
 from rmjax.actions import ACTION_DIM, ActionStats, normalize
 from rmjax.errors import ConfigError, DataError
 from data_pipeline.images import decode_image
+from data_pipeline.shards import slice_bounds
 from data_pipeline.tf_cpu import tf, tfds
 
 
@@ -218,11 +219,6 @@ def validate_schema(builder, image_key: str = "image_0", split: str | None = Non
     optional = tuple(n for n in ("language_embedding", "reward", "discount", "is_terminal") if n in steps)
     return Schema(image_key=image_key, image_keys=(image_key, *others), image_shape=tuple(image.shape),
                   optional_present=optional)
-
-
-def slice_bounds(num_episodes: int, index: int, count: int) -> tuple[int, int]:
-    """Episodes [start, stop) of process `index` of `count`: contiguous, near-equal, covering all."""
-    return num_episodes * index // count, num_episodes * (index + 1) // count
 
 
 # Keys of a stacked episode -> the step features they are parsed from (plus "image", the primary camera).

@@ -143,3 +143,9 @@ def all_manifests(out: str) -> list[dict]:
 def shard_paths(out: str) -> list[str]:
     """The complete shards recorded in the manifests under `out`, in (process, shard) order."""
     return [os.path.join(out, s["file"]) for m in all_manifests(out) for s in m["shards"]]
+
+
+def slice_bounds(num_items: int, index: int, count: int) -> tuple[int, int]:
+    """Items [start, stop) of process `index` of `count`: contiguous, near-equal, covering all
+    (episodes of a split, records of a preference folder)."""
+    return num_items * index // count, num_items * (index + 1) // count

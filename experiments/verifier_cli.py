@@ -73,7 +73,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                           vocab_size=model_cfg.vocab_size, seed=cfg.seed, num_epochs=None)
     eval_loader = (LoaderConfig(os.path.abspath(args.eval_prefs), groups_per_batch=local, image_size=size,
                                 vocab_size=model_cfg.vocab_size, shuffle=False, num_epochs=1,
-                                stats_dir=loader.prefs_dir)
+                                drop_remainder=False, pad_last=True, stats_dir=loader.prefs_dir)
                    if args.eval_prefs else None)
     task = verifier_task(model_cfg, cfg.seed)
     last = fit(task, cfg, args.run, resolved(cfg, model=model_cfg, loader=loader, eval_loader=eval_loader,

@@ -390,3 +390,24 @@ def test_corrupt_config_is_exit_2(tmp_path, capsys):
     assert cli.main(["prefs", "generate", "--data-dir", data, "--policy", "random", "--out", str(out)]) == 2
     assert "cannot be read as JSON" in capsys.readouterr().err
     assert cli.main(["prefs", "inspect", str(out)]) == 2
+
+
+def test_held_out_loader_scores_every_group_once_with_equal_batch_counts(tmp_path):
+    # 24 groups; a held-out loader once dropped the last partial batch (and grain's sharding dropped
+    # records), so a held-out set smaller than a batch was never scored.
+    out = str(tmp_path / "prefs")
+    generate(_prefs_cfg(_small_dataset(str(tmp_path / "d")), groups_per_shard=8), out, 0, _random)
+    for processes, groups, batches in [(1, 32, 1), (4, 5, 2), (5, 4, 2)]:
+        seen, counts = [], []
+        for p in range(processes):
+            cfg = LoaderConfig(out, groups_per_batch=groups, image_size=(8, 8), shuffle=False, num_epochs=1,
+                               drop_remainder=False, pad_last=True, process_index=p, process_count=processes)
+            got = list(make_loader(cfg))
+            counts.append(len(got))
+            for b in got:
+                assert len(b["valid"]) == groups
+                seen += [(int(e), int(s)) for e, s, v in zip(b["episode"], b["step"], b["valid"]) if v.any()]
+        assert counts == [batches] * processes
+        assert sorted(seen) == sorted({(e, s) for e in range(6) for s in range(4)})
+    with pytest.raises(ConfigError, match="pad_last"):
+        LoaderConfig(out, pad_last=True, drop_remainder=True)
