@@ -31,7 +31,7 @@ from rmjax.samplers import Sampler
 from data_pipeline import shards
 from data_pipeline.images import decode_images
 from data_pipeline.preferences import comparison_counts, make_clusterer
-from data_pipeline.rlds import ReaderConfig, StepTuple, iter_tuples, open_builder
+from data_pipeline.rlds import ReaderConfig, SkipCounter, StepTuple, iter_tuples, open_builder
 from data_pipeline.stats import dataset_identity, load_or_compute_stats
 
 SAMPLER_CHOICES = ("policy", "gaussian", "random")
@@ -217,6 +217,8 @@ def generate(cfg: PrefsConfig, out: str, process_index: int, make_sampler: Calla
     """Generate (or resume) this process's shards under `out`; returns its manifest."""
     if not 0 <= process_index < cfg.num_processes:
         raise ConfigError(f"process index {process_index} is outside 0..{cfg.num_processes - 1}")
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ConfigError(f"--out {out!r} is a file, not a folder")
     builder = open_builder(cfg.data_dir)  # fail on a bad path before writing anything
     if cfg.split not in builder.info.splits:
         raise ConfigError(f"dataset {cfg.data_dir}: no split {cfg.split!r}; it has {sorted(builder.info.splits)}")
@@ -253,11 +255,18 @@ def generate(cfg: PrefsConfig, out: str, process_index: int, make_sampler: Calla
         os.unlink(stray)
 
     runner = _BatchRunner(cfg, sampler, stats)
+    # k-means under vmap rounds differently at another per-device batch, and a few of a shard's
+    # representatives change: a resume on another device count would mix two outputs.
+    if manifest["shards"] and manifest.get("devices", runner.mesh.size) != runner.mesh.size:
+        raise ConfigError(f"{out} was generated on {manifest['devices']} local devices, this process has "
+                          f"{runner.mesh.size}; resume with the same device count or use a new --out")
+    manifest["devices"] = runner.mesh.size
     base_key = jax.random.fold_in(jax.random.key(cfg.seed), process_index)
     done = len(manifest["shards"])
     total = stats.num_transitions // cfg.num_processes if stats.num_transitions else None
     bar = tqdm(total=total, unit="tuple", file=sys.stderr, disable=not progress, desc=f"prefs p{process_index}")
-    for j, chunk in enumerate(_chunks(iter_tuples(reader, stats), cfg.groups_per_shard)):
+    skips = SkipCounter()  # over the whole slice: a resume re-reads the episodes of finished shards
+    for j, chunk in enumerate(_chunks(iter_tuples(reader, stats, skips), cfg.groups_per_shard)):
         bar.update(len(chunk))
         if j < done:
             continue  # made before the interruption; its tuples are read to keep the stream aligned
@@ -267,7 +276,7 @@ def generate(cfg: PrefsConfig, out: str, process_index: int, make_sampler: Calla
         manifest["shards"].append({"file": name, "index": j, "sha256": digest, **summary})
         shards.save_manifest(mpath, manifest)
     bar.close()
-    manifest["complete"] = True
+    manifest.update(complete=True, skipped_episodes=skips.episodes, skipped_reasons=dict(skips.reasons))
     shards.save_manifest(mpath, manifest)
     return manifest
 
@@ -287,6 +296,7 @@ def summarize_prefs(out: str) -> dict:
     return {
         "groups": sum(s["groups"] for s in entries),
         "comparisons": sum(s["comparisons"] for s in entries),
+        "skipped_episodes": sum(m.get("skipped_episodes", 0) for m in manifests),
         "ties": sum(s["ties"] for s in entries),
         "k": cfg["k"], "n": cfg["n"], "sampler": cfg["sampler"], "policy": cfg["policy"],
         "shards": len(entries),

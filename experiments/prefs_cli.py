@@ -28,7 +28,9 @@ def _cmd_prefs_generate(args: argparse.Namespace) -> int:
     shards = manifest["shards"]
     print(json.dumps({"out": args.out, "process": process_index, "shards": len(shards),
                       "groups": sum(s["groups"] for s in shards),
-                      "comparisons": sum(s["comparisons"] for s in shards), "complete": manifest["complete"]}))
+                      "comparisons": sum(s["comparisons"] for s in shards), "complete": manifest["complete"],
+                      "skipped_episodes": manifest.get("skipped_episodes", 0),
+                      "skipped_reasons": manifest.get("skipped_reasons", {})}))
     return 0
 
 

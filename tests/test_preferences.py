@@ -390,6 +390,9 @@ def test_corrupt_config_is_exit_2(tmp_path, capsys):
     assert cli.main(["prefs", "generate", "--data-dir", data, "--policy", "random", "--out", str(out)]) == 2
     assert "cannot be read as JSON" in capsys.readouterr().err
     assert cli.main(["prefs", "inspect", str(out)]) == 2
+    (tmp_path / "f").write_text("")
+    assert cli.main(["prefs", "generate", "--data-dir", data, "--policy", "random", "--out", str(tmp_path / "f")]) == 2
+    assert "is a file" in capsys.readouterr().err
 
 
 def test_held_out_loader_scores_every_group_once_with_equal_batch_counts(tmp_path):
@@ -411,3 +414,32 @@ def test_held_out_loader_scores_every_group_once_with_equal_batch_counts(tmp_pat
         assert sorted(seen) == sorted({(e, s) for e in range(6) for s in range(4)})
     with pytest.raises(ConfigError, match="pad_last"):
         LoaderConfig(out, pad_last=True, drop_remainder=True)
+
+
+def test_skipped_episodes_are_counted_in_the_manifest(tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    eps = [make_episode(images={"image_0": rng.integers(0, 255, (3, 8, 8, 3), dtype=np.uint8)},
+                        states=np.zeros((3, 7)), actions=np.c_[rng.normal(0, 0.01, (3, 6)), np.ones(3)],
+                        instruction="task") for _ in range(4)]
+    eps[2]["steps"][1]["action"][0] = np.nan
+    data = write_rlds(str(tmp_path / "d"), {"train": eps}, bridge_features((8, 8)))
+    out = str(tmp_path / "o")
+    assert cli.main(["prefs", "generate", "--data-dir", data, "--policy", "random", "--n", "8", "--k", "4",
+                     "--on-bad", "skip", "--out", out, "--no-progress"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["groups"] == 9 and printed["skipped_episodes"] == 1
+    assert list(printed["skipped_reasons"]) == ["action: non-finite value"]
+    assert summarize_prefs(out)["skipped_episodes"] == 1
+
+
+def test_resume_on_another_device_count_is_refused(tmp_path):
+    out = str(tmp_path / "prefs")
+    cfg = _prefs_cfg(_small_dataset(str(tmp_path / "d")), groups_per_shard=8)
+    generate(cfg, out, 0, _random)
+    mpath = shards.manifest_path(out, 0, 1)
+    manifest = shards.load_manifest(mpath)
+    used = manifest["devices"]
+    manifest.update(shards=manifest["shards"][:1], complete=False, devices=used + 1)  # as if begun elsewhere
+    shards.save_manifest(mpath, manifest)
+    with pytest.raises(ConfigError, match=f"generated on {used + 1} local devices"):
+        generate(cfg, out, 0, _random)
