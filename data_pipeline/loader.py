@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from typing import Iterator
 
 import grain
 import numpy as np
@@ -46,7 +47,7 @@ class LoaderConfig:
     # scored exactly once and every process runs the same number of (collective) eval steps.
     pad_last: bool = False
     worker_count: int = 0  # grain worker processes; 0 decodes in the calling process
-    process_index: int | None = None  # None: grain's ShardByJaxProcess
+    process_index: int | None = None  # None: jax.process_index() of jax.process_count()
     process_count: int | None = None
     # Where the action statistics for tokens come from (default: prefs_dir). A held-out set must be
     # tokenized like the training set, so its loader points here at the training preferences.
@@ -87,8 +88,9 @@ def load_stats(prefs_dir: str) -> ActionStats:
     return ActionStats.from_dict(read_json(path, "written by 'rmjax prefs generate'; regenerate the folder"))
 
 
-def make_loader(cfg: LoaderConfig) -> grain.DataLoader:
-    """A grain DataLoader over every complete shard in `cfg.prefs_dir`."""
+def make_loader(cfg: LoaderConfig) -> grain.DataLoader | Iterator[dict]:
+    """A grain DataLoader over every complete shard in `cfg.prefs_dir` (with `pad_last`, a plain
+    iterator over its padded batches: one pass needs no saved position)."""
     paths = shards.shard_paths(cfg.prefs_dir)
     if not paths:
         raise ConfigError(f"{cfg.prefs_dir!r} holds no complete preference shards")

@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from rmjax import config as config_lib
 from rmjax.errors import ConfigError, UserError
-from rmjax.fileio import append_json_line, atomic_write_text, truncate_json_lines
+from rmjax.fileio import append_json_line, atomic_write_text, read_json, truncate_json_lines
 from rmjax.losses import grouped_margin_bradley_terry, rmse_regression
 from rmjax.sharding import batch_sharding, make_mesh, state_shardings
 
@@ -173,12 +173,7 @@ class Run:
         resolved = json.loads(json.dumps(resolved))  # tuples become lists, as they are stored
         path = os.path.join(self.dir, "config.json")
         if os.path.exists(path):
-            try:
-                with open(path) as f:
-                    existing = json.load(f)
-            except json.JSONDecodeError as e:
-                raise ConfigError(f"{path} is not valid JSON ({e}); it was not written by rmjax as it stands: "
-                                  f"restore it or use a new --run") from None
+            existing = read_json(path, "restore it or use a new --run")
             if existing != resolved:
                 diff = _diff(existing, resolved)
                 raise ConfigError(f"run {run_dir} was started with another config ({diff}); use a new --run "
@@ -338,16 +333,16 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
         start, state, loader_state, _ = restored
         if loader_state is not None:
             batches.set_state(loader_state)
-    # Every process trains; only the first writes the logs (a shared run folder would get one copy
-    # of each line per process). Lines after the checkpoint we resume from are logged again.
-    primary = jax.process_index() == 0
-    if primary:
-        truncate_json_lines(run.metrics, start)
     elif init_from:
         # (model, optimizer): the model's leaves from init_from, the fresh optimizer's kept.
         pretrained = restore_newest(init_from, state)
         model_leaves = jax.tree.leaves(pretrained[0])
         state = jax.tree.unflatten(jax.tree.structure(state), model_leaves + jax.tree.leaves(state)[len(model_leaves):])
+    # Every process trains; only the first writes the logs (a shared run folder would get one copy
+    # of each line per process). Lines after the checkpoint we resume from are logged again.
+    primary = jax.process_index() == 0
+    if primary:
+        truncate_json_lines(run.metrics, start)
     first = task.prepare(next(batches))
     train_step, batch_sh = make_train_step(task, cfg, graphdef, shardings, mesh, first)
     eval_step = make_eval_step(task, cfg, graphdef, shardings, batch_sh) if make_eval_batches else None

@@ -138,7 +138,7 @@ def test_corrupt_run_config_is_exit_2(prefs, tmp_path):
     out.mkdir()
     (out / "config.json").write_text('{"train": {"steps": 2')
     proc = run(prefs, str(out), 2, check=False)
-    assert proc.returncode == 2 and "config.json is not valid JSON" in proc.stderr
+    assert proc.returncode == 2 and "config.json cannot be read as JSON" in proc.stderr
     assert (out / "config.json").read_text() == '{"train": {"steps": 2'  # left for a person to look at
 
 
