@@ -179,11 +179,11 @@ class Env:
             q = s.q_cmd + frac * (q_new - s.q_cmd)
             return mjx.step(m, d.replace(ctrl=jnp.concatenate([q, fingers[None]])))
 
+        # As after MuJoCo's mj_step, positions (xpos, sites, cameras) are those computed before the
+        # last substep's integration, 5 ms behind qpos (about 0.5 mm while the arm moves). Refreshing
+        # them here (mjx.kinematics + camlight) measured 61-76 ms per 8-env step against 41, and 10 s more
+        # compile, on the 2-core CPU, for a lag well below a token bin: left as MuJoCo has it.
         d = jax.lax.fori_loop(0, cfg.substeps, substep, s.data)
-        # mjx.step computes positions before it integrates, so its xpos, site and camera poses are a
-        # substep behind qpos; refresh them, so the image, the EEF state and the success check all
-        # describe the state returned (about 0.5 mm and 60 of 8k pixels apart otherwise).
-        d = mjx.camlight(m, mjx.kinematics(m, d))
         return EnvState(d, pos, mat, q_new, g, s.t + 1)
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:

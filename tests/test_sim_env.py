@@ -153,14 +153,6 @@ def test_step_shapes_and_determinism(env, state0):
     np.testing.assert_allclose(s1.target_pos - state0.target_pos,
                                np.tile([0.01, -0.01, -0.02], (B, 1)), atol=1e-6)
     assert env.jit.success(s1).shape == (B,)
-    # Positions describe the qpos returned, not the substep before it (what CPU MuJoCo's forward
-    # kinematics gives for that qpos), so image, EEF state and success check see the same state.
-    m = scene.build_model(TASK)
-    d = mujoco.MjData(m)
-    d.qpos[:], d.mocap_pos[:] = np.asarray(s1.data.qpos[0]), np.asarray(s1.data.mocap_pos[0])
-    mujoco.mj_kinematics(m, d)
-    np.testing.assert_allclose(np.asarray(s1.data.xpos[0]), d.xpos, atol=2e-5)
-    np.testing.assert_allclose(np.asarray(s1.data.site_xpos[0]), d.site_xpos, atol=2e-5)
 
 
 def test_physics_jit_agrees_with_the_default_compile(env, state0):
