@@ -288,7 +288,7 @@ def _check_episode(steps: dict, index: int, cfg: ReaderConfig, source: str) -> E
         arrays[key] = value.astype(np.float32, copy=False)
     for t, image in enumerate(steps["image"]):
         # The bytes are decoded later, by the loader; a record that is no image at all is found here,
-        # where it can be skipped, from its first bytes (a full decode would double the read time).
+        # where it can be skipped, from its first bytes (a full decode here would decode every frame twice).
         if not bytes(image[:8]).startswith(_IMAGE_SIGNATURES):
             raise DataError(f"not a JPEG or PNG image ({len(image)} bytes, starting {bytes(image[:4])!r})",
                             feature=f"observation/{cfg.image_key}", step=t, **where)
