@@ -31,7 +31,7 @@ from rmjax.samplers import Sampler
 from data_pipeline import shards
 from data_pipeline.images import decode_images
 from data_pipeline.preferences import comparison_counts, make_clusterer
-from data_pipeline.rlds import ReaderConfig, SkipCounter, StepTuple, iter_tuples, open_builder
+from data_pipeline.rlds import ReaderConfig, SkipCounter, StepTuple, iter_tuples, open_builder, require_split
 from data_pipeline.stats import dataset_identity, load_or_compute_stats
 
 SAMPLER_CHOICES = ("policy", "gaussian", "random")
@@ -220,8 +220,7 @@ def generate(cfg: PrefsConfig, out: str, process_index: int, make_sampler: Calla
     if os.path.exists(out) and not os.path.isdir(out):
         raise ConfigError(f"--out {out!r} is a file, not a folder")
     builder = open_builder(cfg.data_dir)  # fail on a bad path before writing anything
-    if cfg.split not in builder.info.splits:
-        raise ConfigError(f"dataset {cfg.data_dir}: no split {cfg.split!r}; it has {sorted(builder.info.splits)}")
+    require_split(builder, cfg.split, cfg.data_dir)
     if builder.info.splits[cfg.split].num_examples == 0:
         raise DataError("the split has no episodes to generate preferences from", source=cfg.data_dir,
                         split=cfg.split)

@@ -186,11 +186,18 @@ def _flatten(features, prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def require_split(builder, split: str, source=None) -> None:
+    """ConfigError naming the splits there are, when the dataset has no `split`."""
+    if split not in builder.info.splits:
+        raise ConfigError(f"dataset {source or builder.data_dir}: no split {split!r}; it has "
+                          f"{sorted(builder.info.splits)}")
+
+
 def validate_schema(builder, image_key: str = "image_0", split: str | None = None) -> Schema:
     """Check the feature spec against the Bridge schema before reading a record."""
     source = builder.data_dir
-    if split is not None and split not in builder.info.splits:
-        raise ConfigError(f"dataset {source}: no split {split!r}; it has {sorted(builder.info.splits)}")
+    if split is not None:
+        require_split(builder, split)
     features = builder.info.features
     if "steps" not in features or not isinstance(features["steps"], tfds.features.Dataset):
         raise DataError("the dataset has no 'steps' sequence; this is not RLDS", source=source, feature="steps")

@@ -15,9 +15,9 @@ import os
 import numpy as np
 
 from rmjax.actions import ActionStats
-from rmjax.errors import ConfigError, DataError
+from rmjax.errors import DataError
 from rmjax.fileio import atomic_write_json
-from data_pipeline.rlds import ReaderConfig, iter_episodes, open_builder, whole_split
+from data_pipeline.rlds import ReaderConfig, iter_episodes, open_builder, require_split, whole_split
 
 CACHE_PREFIX = "action_stats-"
 
@@ -47,8 +47,7 @@ def dataset_identity(cfg: ReaderConfig) -> dict:
     content hashes, its dataset_info.json, and the bad-record policy."""
     builder = open_builder(cfg.data_dir)
     folder = str(builder.data_dir)
-    if cfg.split not in builder.info.splits:
-        raise ConfigError(f"dataset {cfg.data_dir}: no split {cfg.split!r}; it has {sorted(builder.info.splits)}")
+    require_split(builder, cfg.split, cfg.data_dir)
     split = builder.info.splits[cfg.split]
     files = []
     for name in split.filenames:

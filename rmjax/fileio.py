@@ -73,7 +73,10 @@ def read_json_lines(path: str) -> list[dict]:
     if not os.path.exists(path):
         return []
     with open(path) as f:
-        text = f.read()
+        return _parse_json_lines(f.read())
+
+
+def _parse_json_lines(text: str) -> list[dict]:
     lines = text.split("\n")
     rows = []
     for i, line in enumerate(lines):
@@ -94,7 +97,7 @@ def truncate_json_lines(path: str, last_step: int) -> None:
         return
     with open(path) as f:
         text = f.read()
-    rows = [r for r in read_json_lines(path) if r["step"] <= last_step]
+    rows = [r for r in _parse_json_lines(text) if r["step"] <= last_step]
     kept = "".join(json.dumps(r) + "\n" for r in rows)
     if kept != text:  # left alone (not even touched) when there is nothing to drop
         atomic_write_text(path, kept)

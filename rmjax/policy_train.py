@@ -38,7 +38,7 @@ from tqdm.auto import tqdm
 from rmjax.actions import ActionStats
 from rmjax.checkpoint import Checkpointer
 from rmjax.errors import ConfigError
-from rmjax.fileio import (append_json_line, atomic_write_figure, atomic_write_json, read_json_lines,
+from rmjax.fileio import (append_json_line, atomic_write_figure, atomic_write_json, read_json, read_json_lines,
                           truncate_json_lines)
 from rmjax.models.policy import Policy, PolicyConfig, count_params
 
@@ -155,11 +155,7 @@ def check_run_dir(run_dir: str, resolved: Mapping[str, Any]) -> bool:
     """
     path = os.path.join(run_dir, CONFIG_FILE)
     if os.path.exists(path):
-        with open(path) as f:
-            try:
-                old = json.load(f)
-            except json.JSONDecodeError as e:
-                raise ConfigError(f"{path} is not valid JSON ({e}); use a new --out") from e
+        old = read_json(path, "use a new --out")
         diffs = _differences(old, dict(resolved))
         if diffs:
             raise ConfigError(f"{run_dir} holds a run with another configuration ({'; '.join(diffs[:5])}"

@@ -418,11 +418,7 @@ def read_run_config(run_dir: str) -> dict:
     if not os.path.exists(path):
         raise ConfigError(f"run {run_dir!r} has no config.json; is it a folder written by 'rmjax verifier train' "
                           f"or 'rmjax convert llava'?")
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except json.JSONDecodeError as e:
-        raise ConfigError(f"{path} is not valid JSON: {e}") from e
+    return read_json(path, "restore it or make the run again")
 
 
 def restore_newest(run_dir: str, abstract_state):
