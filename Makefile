@@ -18,10 +18,11 @@ $(STAMP): requirements.txt pyproject.toml
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
-# Two workers, one test file each at a time (module fixtures built once): CI has 2 cores, and most of
-# a test's time is one single-threaded XLA compile.
+# Two workers, one test file each at a time (module fixtures built once; tests/conftest.py keeps the
+# MJX files together in one worker and hands out the longest first): CI has 2 cores, and most of a
+# test's time is one single-threaded XLA compile.
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadfile tests
+	$(PY) -m pytest -q -n 2 --dist loadgroup tests
 
 demo: $(STAMP)
 	$(PY) -m experiments.demo

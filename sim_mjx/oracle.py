@@ -74,8 +74,12 @@ class SimOracle:
     both_grippers: bool = False
     needs_env_state = True
 
-    def select(self, rng, observations, instructions, env_state: EnvState) -> jax.Array:
+    def scored(self, rng, observations, instructions, env_state: EnvState) -> tuple[jax.Array, jax.Array]:
+        """The candidates tried `[B, K', 7]` (K' = 2K with `both_grippers`) and their progress `[B, K']`."""
         cands = self.propose(rng, observations, instructions)
         if self.both_grippers:
             cands = with_flipped_grippers(cands)
-        return argmax_pick(cands, rollout_progress(self.env, env_state, cands, self.lookahead))
+        return cands, rollout_progress(self.env, env_state, cands, self.lookahead)
+
+    def select(self, rng, observations, instructions, env_state: EnvState) -> jax.Array:
+        return argmax_pick(*self.scored(rng, observations, instructions, env_state))

@@ -3,7 +3,11 @@
 import os
 import tempfile
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
+# LLVM at -O0: the suite's programs are tiny and run in milliseconds, but compiling them is most of
+# its time, and -O0 cuts a verifier step's compile by 40% and an MJX step's by 25% (jaxlib 0.10.2, this
+# CPU). It changes machine code, not the HLO programs or their semantics; the CLI subprocesses that
+# tests start inherit it.
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8 --xla_backend_optimization_level=0")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")
@@ -24,3 +28,29 @@ def bridge_debug_dir() -> str:
     if not os.path.isfile(os.path.join(path, "dataset_info.json")):
         pytest.skip(f"real Bridge V2 debug set not found at {path} (it lives in ../shared/data/bridge_debug)")
     return path
+
+
+# `make test` runs `pytest -n 2 --dist loadgroup`: each module is one unit of work (its module
+# fixtures built once), except the modules that compile MJX physics, which share one unit and so one
+# worker process, where `make_env` and `Env.jit` keep the compiled reset and step (about a minute of
+# compiling each on a CPU, twice over when two workers compile the same program at once).
+MJX_MODULES = ("test_sim_env", "test_sim_oracle", "test_sim_expert", "test_sim_export", "test_sim_render")
+# Units are handed out in collection order as workers free up; the longest first keeps the two
+# workers finishing together (longest-processing-time order). Measured on the 2-core CI machine.
+LONGEST_FIRST = ("mjx", "test_train", "test_bench_counts", "test_verifier_model", "test_preferences",
+                 "test_convert_llava", "test_verifier_report")
+
+
+def _unit(item) -> str:
+    module = item.module.__name__.rsplit(".", 1)[-1]
+    return "mjx" if module in MJX_MODULES else module
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(_unit(item)))
+    rank = {unit: i for i, unit in enumerate(LONGEST_FIRST)}
+    # A stable sort: tests keep their order inside a unit, and MJX_MODULES' order inside "mjx".
+    mjx_order = {m: i for i, m in enumerate(MJX_MODULES)}
+    items.sort(key=lambda it: (rank.get(_unit(it), len(rank)),
+                               mjx_order.get(it.module.__name__.rsplit(".", 1)[-1], 0)))

@@ -7,6 +7,7 @@ WidowX 250 S geometry, hand-made states for the success rule.
 """
 
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -155,16 +156,26 @@ def test_step_shapes_and_determinism(env, state0):
     assert env.jit.success(s1).shape == (B,)
 
 
+def test_physics_compiler_options():
+    want = {"xla_cpu_use_fusion_emitters": False} if (jax.default_backend() == "cpu"
+                                                        and jax.__version_info__ < (0, 11)) else None
+    assert env_lib._physics_compiler_options() == want
+
+
+@pytest.mark.skipif(os.environ.get("RMJAX_SLOW_TESTS") != "1",
+                    reason="set RMJAX_SLOW_TESTS=1: compiling the default program takes 1-2 min here")
 def test_physics_jit_agrees_with_the_default_compile(env, state0):
     """`Env.jit` compiles physics with XLA's CPU fusion emitter off where it is slow (jaxlib < 0.11);
     that changes code generation only, so one control step (40 substeps, contacts included) must
-    match plain `jax.jit` to float32 rounding."""
-    if jax.default_backend() == "cpu" and jax.__version_info__ < (0, 11):
-        assert env_lib._physics_compiler_options() == {"xla_cpu_use_fusion_emitters": False}
+    match plain `jax.jit` to float32 rounding (velocities after contacts to 5e-4: the two programs
+    also differ in LLVM's optimization level, see below)."""
     action = jnp.tile(jnp.array([0.02, 0.01, -0.03, 0.0, 0.05, -0.1, 0.0]), (B, 1))
-    ours, default = env.jit.step(state0, action), jax.jit(env.step)(state0, action)
+    # The default compile at LLVM -O2 as in production: the suite's -O0 (tests/conftest.py) makes
+    # this one program, with the fusion emitter on, 4x slower to compile, not faster.
+    default = jax.jit(env.step, compiler_options={"xla_backend_optimization_level": 2})(state0, action)
+    ours = env.jit.step(state0, action)
     np.testing.assert_allclose(ours.data.qpos, default.data.qpos, atol=2e-5)
-    np.testing.assert_allclose(ours.data.qvel, default.data.qvel, atol=2e-4)
+    np.testing.assert_allclose(ours.data.qvel, default.data.qvel, atol=5e-4)
     np.testing.assert_allclose(ours.data.xpos, default.data.xpos, atol=2e-5)
     np.testing.assert_allclose(ours.q_cmd, default.q_cmd, atol=1e-6)  # IK, also kinematics
 

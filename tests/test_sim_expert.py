@@ -2,7 +2,7 @@
 
 The 256-episode success rates live in BENCHMARKS.md (`python -m sim_mjx.expert --task all`); CI runs
 four episodes of the task the env tests already compiled, plus the other tasks when
-RMJAX_SIM_ALL_TASKS=1 (each further task costs one more MJX compile, about half a minute here).
+RMJAX_SLOW_TESTS=1 (each further task costs one more MJX compile, about half a minute here).
 """
 
 import os
@@ -14,13 +14,13 @@ import pytest
 from sim_mjx import env as env_lib, expert, tasks
 
 B = 4  # the env tests' batch size, so the compiled step is shared
-_ALL = os.environ.get("RMJAX_SIM_ALL_TASKS") == "1"
+_ALL = os.environ.get("RMJAX_SLOW_TESTS") == "1"
 
 
 def _params():
     for name in tasks.TASK_NAMES:
         marks = () if name == "put_carrot_on_plate" or _ALL else (
-            pytest.mark.skip(reason="set RMJAX_SIM_ALL_TASKS=1 for every task's expert"),)
+            pytest.mark.skip(reason="set RMJAX_SLOW_TESTS=1 for every task's expert"),)
         yield pytest.param(name, marks=marks)
 
 

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from sim_mjx import env as env_lib
-from sim_mjx.oracle import SimOracle, rollout_progress, with_flipped_grippers
+from rmjax.select import argmax_pick
+from sim_mjx.oracle import SimOracle, with_flipped_grippers
 
 TASK = "put_carrot_on_plate"
 
@@ -35,9 +36,10 @@ def setup():
 def test_oracle_lookahead_matches_stepping_each_candidate_alone_and_picks_the_best(setup):
     env, state, cands = setup
     oracle = SimOracle(env, lambda rng, obs, instr: cands, lookahead=2)
-    # One compile for both (MJX compiles slowly on CPU): the oracle's progress table and its pick.
-    got, picked = env_lib.physics_jit(lambda s: (rollout_progress(env, s, cands, 2),
-                                                 oracle.select(jax.random.key(0), {}, None, s)))(state)
+    # One physics program (MJX compiles slowly on CPU): the oracle's progress table, then its pick.
+    tried, got = env_lib.physics_jit(lambda s: oracle.scored(jax.random.key(0), {}, None, s))(state)
+    np.testing.assert_array_equal(np.asarray(tried), np.asarray(cands))
+    picked = argmax_pick(tried, got)
     rows = jax.tree_util.tree_map(lambda x: jnp.repeat(x, 2, axis=0), state)  # env 0, env 0, env 1, env 1
     flat = cands.reshape(4, 7)
     for _ in range(2):
