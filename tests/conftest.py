@@ -32,11 +32,12 @@ def bridge_debug_dir() -> str:
 
 # `make test` runs `pytest -n 2 --dist loadgroup`: each module is one unit of work (its module
 # fixtures built once), except the modules that compile MJX physics, which share one unit and so one
-# worker process, where `make_env` and `Env.jit` keep the compiled reset and step (about a minute of
-# compiling each on a CPU, twice over when two workers compile the same program at once).
+# worker process, where `make_env` and `Env.jit` keep the compiled reset and step (the step is about a
+# minute of compiling on a CPU, paid twice when two workers compile the same program at once).
 MJX_MODULES = ("test_sim_env", "test_sim_oracle", "test_sim_expert", "test_sim_export", "test_sim_render")
 # Units are handed out in collection order as workers free up; the longest first keeps the two
-# workers finishing together (longest-processing-time order). Measured on the 2-core CI machine.
+# workers finishing together (longest-processing-time order; the longest here, by --durations on a
+# 2-core machine like CI).
 LONGEST_FIRST = ("mjx", "test_train", "test_bench_counts", "test_verifier_model", "test_preferences",
                  "test_convert_llava", "test_verifier_report")
 
