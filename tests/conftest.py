@@ -42,9 +42,12 @@ LONGEST_FIRST = ("mjx", "test_train", "test_bench_counts", "test_verifier_model"
                  "test_convert_llava", "test_verifier_report")
 
 
+def _module(item) -> str:
+    return item.module.__name__.rsplit(".", 1)[-1]
+
+
 def _unit(item) -> str:
-    module = item.module.__name__.rsplit(".", 1)[-1]
-    return "mjx" if module in MJX_MODULES else module
+    return "mjx" if _module(item) in MJX_MODULES else _module(item)
 
 
 def pytest_collection_modifyitems(config, items):
@@ -54,4 +57,4 @@ def pytest_collection_modifyitems(config, items):
     # A stable sort: tests keep their order inside a unit, and MJX_MODULES' order inside "mjx".
     mjx_order = {m: i for i, m in enumerate(MJX_MODULES)}
     items.sort(key=lambda it: (rank.get(_unit(it), len(rank)),
-                               mjx_order.get(it.module.__name__.rsplit(".", 1)[-1], 0)))
+                               mjx_order.get(_module(it), 0)))

@@ -163,7 +163,7 @@ def test_physics_compiler_options():
 
 
 @pytest.mark.skipif(os.environ.get("RMJAX_SLOW_TESTS") != "1",
-                    reason="set RMJAX_SLOW_TESTS=1: compiling the default program takes 1-2 min here")
+                    reason="set RMJAX_SLOW_TESTS=1: compiling the default program takes 1.5-2 min here")
 def test_physics_jit_agrees_with_the_default_compile(env, state0):
     """`Env.jit` compiles physics with XLA's CPU fusion emitter off where it is slow (jaxlib < 0.11);
     that changes code generation only, so one control step (40 substeps, contacts included) must
