@@ -31,6 +31,7 @@ import numpy as np
 import optax
 import orbax.checkpoint as ocp
 from flax import nnx
+from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from rmjax import config as config_lib
@@ -204,15 +205,25 @@ class Run:
                     loader_state = None
                 return step, restored["state"], loader_state, restored["meta"]
             except Exception as e:  # orbax raises many types for damaged files
-                # Moved aside, not deleted: a person may want to look at it; and out of the way of
-                # the step number, which training will reach and save again.
-                aside = os.path.join(self.dir, "unreadable_checkpoints", f"{step}-{int(time.time())}")
-                os.makedirs(os.path.dirname(aside), exist_ok=True)
-                os.replace(os.path.join(self.dir, "checkpoints", str(step)), aside)
-                self.manager.reload()
-                print(f"rmjax: warning: checkpoint {step} in {self.dir} cannot be restored ({type(e).__name__}: "
-                      f"{str(e).splitlines()[0][:200]}); moved to {aside}, trying the one before", file=sys.stderr)
+                self._move_aside(step, f"{type(e).__name__}: {str(e).splitlines()[0][:200]}")
         return None
+
+    def _move_aside(self, step: int, why: str) -> None:
+        """Move checkpoint `step` to unreadable_checkpoints/: not deleted, as a person may want to
+        look at it; and out of the way of the step number, which training will reach and save again.
+        Under jax.distributed every process shares the run folder and fails on the same files: one
+        process moves, and all wait for the move before any looks at the checkpoints again."""
+        aside = None
+        if jax.process_index() == 0:
+            aside = os.path.join(self.dir, "unreadable_checkpoints", f"{step}-{int(time.time())}")
+            os.makedirs(os.path.dirname(aside), exist_ok=True)
+            os.replace(os.path.join(self.dir, "checkpoints", str(step)), aside)
+        if jax.process_count() > 1:
+            multihost_utils.sync_global_devices(f"rmjax: checkpoint {step} moved aside")
+        self.manager.reload()
+        where = f"moved to {aside}" if aside else "moved aside by process 0"
+        print(f"rmjax: warning: checkpoint {step} in {self.dir} cannot be restored ({why}); {where}, "
+              f"trying the one before", file=sys.stderr)
 
     def close(self):
         self.manager.wait_until_finished()

@@ -16,6 +16,11 @@ def run_distributed(script: str, args_for: list[list[str]], timeout: float = 300
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     procs = [subprocess.Popen([sys.executable, script] + [a.replace("{port}", port) for a in args], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for args in args_for]
-    for p in procs:
-        _, err = p.communicate(timeout=timeout)
-        assert p.returncode == 0, err[-2000:]
+    try:
+        for p in procs:
+            _, err = p.communicate(timeout=timeout)
+            assert p.returncode == 0, err[-2000:]
+    finally:  # one that failed leaves its peers waiting on it forever
+        for p in procs:
+            p.kill()
+            p.wait()

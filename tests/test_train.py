@@ -155,6 +155,23 @@ def test_corrupt_checkpoint_is_reported_and_the_previous_used(prefs, reference, 
     assert_trees_equal(final_params(out, 12), final_params(reference, 12))
 
 
+def test_two_processes_skip_an_unreadable_checkpoint_together(tmp_path):
+    """Both processes of a jax.distributed run resume from the checkpoint before an unreadable one,
+    which is moved aside once."""
+    from processes import run_distributed
+
+    script = os.path.join(os.path.dirname(__file__), "distributed_restore.py")
+    run_dir = str(tmp_path / "run")
+    # Before the fix the second mover crashed and its peer waited forever in the restore: a short limit.
+    run_distributed(script, [[str(i), "{port}", run_dir, str(tmp_path / f"{i}.json")] for i in range(2)], timeout=120)
+    seen = [json.load(open(tmp_path / f"{i}.json")) for i in range(2)]
+    for i, got in enumerate(seen):
+        assert got["step"] == 1 and got["meta"] == {"step": 1}
+        # Step 1's values (arange(8) + 1), this process's half of them: the data axis splits 8 by 4.
+        np.testing.assert_array_equal(got["local"], np.arange(8.0)[4 * i:4 * i + 4] + 1)
+        assert len(got["aside"]) == 1 and got["aside"][0].startswith("2-") and "2" not in got["left"]
+
+
 def test_other_config_in_existing_run_is_exit_2(prefs, reference):
     proc = run(prefs, reference, 12, "--set", "alpha=0.5", check=False)
     assert proc.returncode == 2 and "another config" in proc.stderr and "alpha: 0.1 there vs 0.5 now" in proc.stderr
