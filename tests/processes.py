@@ -8,12 +8,14 @@ import sys
 
 def run_distributed(script: str, args_for: list[list[str]], timeout: float = 300) -> None:
     """Start `script` once per argument list, with `{port}` in the arguments replaced by a free
-    loopback port for the coordinator; assert every process exits 0. XLA_FLAGS is left to the
-    script (each process sets its own simulated device count)."""
+    loopback port for the coordinator; assert every process exits 0. XLA_FLAGS pass on without
+    the simulated device count, which each script appends for itself."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = str(s.getsockname()[1])
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split()
+                                if not f.startswith("--xla_force_host_platform_device_count"))
     procs = [subprocess.Popen([sys.executable, script] + [a.replace("{port}", port) for a in args], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for args in args_for]
     try:
