@@ -14,6 +14,12 @@ from typing import Any
 from rmjax.errors import ConfigError
 
 
+def require_folder(path: str, flag: str) -> None:
+    """A ConfigError when `path` (given as `flag`) exists and is not a folder; absent is fine."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ConfigError(f"{flag} {path!r} is a file, not a folder")
+
+
 def atomic_write_bytes(path: str, data: bytes) -> None:
     """Write `data` to `path` through a temporary file in the same folder and an atomic rename."""
     folder = os.path.dirname(os.path.abspath(path))

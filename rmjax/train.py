@@ -36,7 +36,8 @@ from tqdm import tqdm
 
 from rmjax import config as config_lib
 from rmjax.errors import ConfigError, UserError
-from rmjax.fileio import append_json_line, atomic_write_text, read_json, truncate_json_lines
+from rmjax.fileio import (append_json_line, atomic_write_bytes, atomic_write_text, read_json, require_folder,
+                          truncate_json_lines)
 from rmjax.losses import grouped_margin_bradley_terry, rmse_regression
 from rmjax.sharding import batch_sharding, make_mesh, state_shardings
 
@@ -172,6 +173,7 @@ class Run:
     def __init__(self, run_dir: str, resolved: dict, cfg: TrainConfig):
         self.dir = os.path.abspath(run_dir)
         resolved = json.loads(json.dumps(resolved))  # tuples become lists, as they are stored
+        require_folder(self.dir, "--run")
         path = os.path.join(self.dir, "config.json")
         if os.path.exists(path):
             existing = read_json(path, "restore it or use a new --run")
@@ -186,26 +188,49 @@ class Run:
         self.manager = ocp.CheckpointManager(os.path.join(self.dir, "checkpoints"), options=options)
         self.metrics = os.path.join(self.dir, "metrics.jsonl")
 
-    def save(self, step: int, state, loader_state: bytes | None, meta: dict) -> None:
+    def save(self, step: int, state, loader_state: bytes, meta: dict) -> None:
+        # The loader's position is per process (each reads its own slice of the shards, and grain
+        # checks the slice when it restores), but orbax writes JSON items from process 0 alone: each
+        # process writes its own file, before the checkpoint exists, so a finished one has them all.
+        atomic_write_bytes(self._loader_path(step), loader_state)
+        meta = {**meta, "process_count": jax.process_count()}
         items = {"state": ocp.args.StandardSave(state), "meta": ocp.args.JsonSave(meta)}
-        if loader_state is not None:
-            items["loader"] = ocp.args.JsonSave({"state": loader_state.decode()})
         self.manager.save(step, args=ocp.args.Composite(**items), force=True)
+        self._prune_loader_states(keep=set(self.manager.all_steps()) | {step})
 
-    def restore_latest(self, abstract_state) -> tuple[int, Any, bytes | None, dict] | None:
-        """The newest checkpoint that restores; unreadable ones are reported and skipped."""
+    def _loader_path(self, step: int) -> str:
+        return os.path.join(self.dir, "loader_states", f"{step}-process{jax.process_index()}.json")
+
+    def _prune_loader_states(self, keep: set[int]) -> None:
+        """Remove this process's loader positions of the checkpoints orbax no longer keeps."""
+        folder, mine = os.path.join(self.dir, "loader_states"), f"-process{jax.process_index()}.json"
+        for name in os.listdir(folder):
+            step = name[:-len(mine)] if name.endswith(mine) else ""
+            if step.isdigit() and int(step) not in keep:
+                os.remove(os.path.join(folder, name))
+
+    def restore_latest(self, abstract_state) -> tuple[int, Any, bytes, dict] | None:
+        """The newest checkpoint that restores, with this process's loader position; unreadable
+        checkpoints are reported and skipped."""
         for step in sorted(self.manager.all_steps(), reverse=True):
             try:
                 items = {"state": ocp.args.StandardRestore(abstract_state), "meta": ocp.args.JsonRestore()}
                 restored = self.manager.restore(step, args=ocp.args.Composite(**items))
-                try:
-                    loader = self.manager.restore(step, args=ocp.args.Composite(loader=ocp.args.JsonRestore()))
-                    loader_state = loader["loader"]["state"].encode()
-                except Exception:  # runs without a stateful loader save none
-                    loader_state = None
-                return step, restored["state"], loader_state, restored["meta"]
             except Exception as e:  # orbax raises many types for damaged files
                 self._move_aside(step, f"{type(e).__name__}: {str(e).splitlines()[0][:200]}")
+                continue
+            meta, path = restored["meta"], self._loader_path(step)
+            saved_by = meta.get("process_count", 1)
+            if saved_by != jax.process_count():
+                raise ConfigError(f"checkpoint {step} in {self.dir} was saved by {saved_by} processes and this run "
+                                  f"has {jax.process_count()}: each process resumes its own slice of the data, so "
+                                  f"resume with {saved_by} processes or use a new --run")
+            if not os.path.exists(path):
+                raise ConfigError(f"checkpoint {step} in {self.dir} has no loader position for process "
+                                  f"{jax.process_index()} ({path} is missing); resuming would replay the data from "
+                                  f"the start: restore the file or use a new --run")
+            with open(path, "rb") as f:
+                return step, restored["state"], f.read(), meta
         return None
 
     def _move_aside(self, step: int, why: str) -> None:
@@ -342,8 +367,7 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
     restored = run.restore_latest(state)
     if restored is not None:
         start, state, loader_state, _ = restored
-        if loader_state is not None:
-            batches.set_state(loader_state)
+        batches.set_state(loader_state)
     elif init_from:
         # (model, optimizer): the model's leaves from init_from, the fresh optimizer's kept.
         pretrained = restore_newest(init_from, state)

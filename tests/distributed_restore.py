@@ -1,6 +1,7 @@
 """Resuming past an unreadable checkpoint as one of two `jax.distributed` CPU processes that share
 one run folder: the newest checkpoint's files are truncated, both processes must fall back to the
-one before, and it must be moved aside once (not once per process, which fails the second mover).
+one before, which must be moved aside once (not once per process, which fails the second mover),
+and each process must get back its own loader position (each reads its own slice of the data).
 
     python tests/distributed_restore.py PROCESS_ID PORT RUN_DIR OUT_JSON
 """
@@ -36,7 +37,7 @@ def state_at(step: int) -> dict:
 cfg = TrainConfig(async_checkpoints=False)
 run = Run(run_dir, {"train": {"steps": 2}}, cfg)
 for step in (1, 2):
-    run.save(step, state_at(step), None, {"step": step})
+    run.save(step, state_at(step), f"process {pid} after step {step}".encode(), {"step": step})
 run.manager.wait_until_finished()
 multihost_utils.sync_global_devices("saved")
 if pid == 0:
@@ -51,6 +52,6 @@ step, state, loader_state, meta = run.restore_latest(abstract)
 run.close()
 local = np.concatenate([np.asarray(s.data) for s in state["w"].addressable_shards])
 with open(out, "w") as f:
-    json.dump({"step": step, "meta": meta, "local": local.tolist(),
+    json.dump({"step": step, "meta": meta, "local": local.tolist(), "loader": loader_state.decode(),
                "aside": sorted(os.listdir(os.path.join(run_dir, "unreadable_checkpoints"))),
                "left": sorted(os.listdir(os.path.join(run_dir, "checkpoints")))}, f)

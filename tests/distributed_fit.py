@@ -1,0 +1,39 @@
+"""`fit` of the toy reward model as one of two `jax.distributed` CPU processes sharing one run folder.
+
+    python tests/distributed_fit.py PROCESS_ID PORT PREFS RUN_DIR PHASE OUT_JSON
+
+PHASE `first` trains 4 steps (checkpoints after steps 2 and 4). PHASE `resume` first truncates
+checkpoint 4's files, so the same command must resume from checkpoint 2, each process at its own
+loader position, and redo steps 3 and 4 on the same batches.
+"""
+
+import json
+import os
+import sys
+
+pid, port, prefs, run_dir, phase, out = int(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5], sys.argv[6]
+os.environ["JAX_PLATFORMS"] = "cpu"
+sys.path.insert(0, os.path.dirname(__file__))
+
+import jax  # noqa: E402
+
+jax.distributed.initialize(f"127.0.0.1:{port}", num_processes=2, process_id=pid)
+
+from jax.experimental import multihost_utils  # noqa: E402
+
+import toy_reward  # noqa: E402
+from data_pipeline.loader import LoaderConfig, make_loader  # noqa: E402
+from rmjax.train import TrainConfig, fit, resolved  # noqa: E402
+
+cfg = TrainConfig(steps=4, groups_per_batch=8, checkpoint_every=2, log_every=1, async_checkpoints=False)
+loader = LoaderConfig(prefs, groups_per_batch=4, image_size=(8, 8), vocab_size=toy_reward.V, seed=1)
+if phase == "resume" and pid == 0:
+    for root, _, files in os.walk(os.path.join(run_dir, "checkpoints", "4", "state")):
+        for name in files:
+            with open(os.path.join(root, name), "r+b") as f:
+                f.truncate(7)
+multihost_utils.sync_global_devices(f"{phase}: ready")
+last = fit(toy_reward.task(), cfg, run_dir, resolved(cfg, loader=loader), lambda: iter(make_loader(loader)),
+           progress=False)
+with open(out, "w") as f:
+    json.dump({k: last[k] for k in ("step", "loss", "pairwise_accuracy", "pairs", "grad_norm")}, f)
