@@ -124,13 +124,18 @@ def normalize(actions, stats: ActionStats = BRIDGE_V2_STATS):
 
 
 def unnormalize(normalized, stats: ActionStats = BRIDGE_V2_STATS):
-    """Normalized actions `[..., 7]` -> raw `[..., 7]` (inverse of `normalize` inside q01..q99)."""
+    """Normalized actions `[..., 7]` -> raw `[..., 7]` (inverse of `normalize` inside q01..q99).
+
+    The gripper is clipped into its absolute range [0, 1]: half the 256 tokens decode below 0 (no
+    Bridge action has them; a uniform random token lands there half the time), and an action
+    outside the action space would be compared with NRMSE over a range of 1 it exceeds. The sim
+    executes the clipped value, so nothing executed changes."""
     xp = _xp(normalized)
     x = xp.asarray(normalized)
     _check_last_dim(x, "unnormalize")
     lo, hi = stats.q01[:NUM_NORMALIZED], stats.q99[:NUM_NORMALIZED]
     head = 0.5 * (x[..., :NUM_NORMALIZED] + 1.0) * (hi - lo) + lo
-    return xp.concatenate([head.astype(x.dtype), x[..., NUM_NORMALIZED:]], axis=-1)
+    return xp.concatenate([head.astype(x.dtype), xp.clip(x[..., NUM_NORMALIZED:], 0.0, 1.0)], axis=-1)
 
 
 def _check_vocab(vocab_size: int):

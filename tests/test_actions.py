@@ -40,6 +40,9 @@ def test_normalize_endpoints_and_unnormalize_inverse():
     np.testing.assert_allclose(actions.normalize(q99, BRIDGE_V2_STATS)[:6], 1.0, atol=1e-6)
     x = np.random.default_rng(0).uniform(q01, q99, size=(100, 7))
     np.testing.assert_allclose(actions.unnormalize(actions.normalize(x)), x, atol=1e-8)
+    # A gripper outside its absolute range [0, 1] (a bin centre below 0) is clipped into it.
+    np.testing.assert_array_equal(actions.unnormalize(np.array([[0.0] * 6 + [g] for g in (-0.5, 0.3, 1.2)]))[:, 6],
+                                  [0.0, 0.3, 1.0])
 
 
 def test_tokenize_hand_values():

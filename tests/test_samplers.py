@@ -28,6 +28,11 @@ def test_random_sampler_draws_bin_centres_uniformly():
     # 256 token values over 255 centres: the top centre gets two tokens' share.
     expected = 3 * 4096 / 256
     assert abs(counts[:254].mean() - expected) < 0.1 * expected and counts[254] > 1.5 * expected
+    # The gripper: bins 1-128 have centres (2i + 1) / 255 - 1 <= 0 (i = 0..127), clipped to 0 (closed);
+    # the other half are the centres in (0, 1].
+    grip = np.asarray(out)[..., 6]
+    assert grip.min() == 0.0 and grip.max() <= 1.0
+    assert abs((grip == 0.0).mean() - 128 / 256) < 0.02
 
 
 def test_fit_gaussian_matches_numpy():
