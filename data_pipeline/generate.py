@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from rmjax.actions import ActionStats
 from rmjax.errors import ConfigError, DataError
-from rmjax.fileio import atomic_write_json, read_json
+from rmjax.fileio import atomic_write_json, read_json, require_folder
 from rmjax.instructions import DEFAULT_MAX_LEN, encode_instructions
 from rmjax.samplers import Sampler
 from data_pipeline import shards
@@ -217,8 +217,7 @@ def generate(cfg: PrefsConfig, out: str, process_index: int, make_sampler: Calla
     """Generate (or resume) this process's shards under `out`; returns its manifest."""
     if not 0 <= process_index < cfg.num_processes:
         raise ConfigError(f"process index {process_index} is outside 0..{cfg.num_processes - 1}")
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise ConfigError(f"--out {out!r} is a file, not a folder")
+    require_folder(out, "--out")
     builder = open_builder(cfg.data_dir)  # fail on a bad path before writing anything
     require_split(builder, cfg.split, cfg.data_dir)
     if builder.info.splits[cfg.split].num_examples == 0:

@@ -104,8 +104,9 @@ def make_loader(cfg: LoaderConfig) -> grain.DataLoader | Iterator[dict]:
     # Our own contiguous slice rather than grain's shard options: those cut every shard to the
     # shortest one's length, leaving records unread (2 of 250 over 4 processes).
     lo, hi = shards.slice_bounds(len(source), index, count)
-    if cfg.pad_last and hi == lo:
-        raise ConfigError(f"{cfg.prefs_dir!r} has {len(source)} groups, fewer than the {count} processes")
+    if hi == lo:
+        raise ConfigError(f"{cfg.prefs_dir!r} has {len(source)} groups, fewer than the {count} processes: "
+                          f"process {index} would read none")
     sampler = grain.samplers.IndexSampler(hi - lo, shard_options=grain.sharding.NoSharding(), shuffle=cfg.shuffle,
                                           num_epochs=cfg.num_epochs, seed=cfg.seed)
     ops = [ParseGroup(cfg.image_size, load_stats(cfg.stats_dir or cfg.prefs_dir), cfg.vocab_size),

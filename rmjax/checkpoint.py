@@ -109,7 +109,23 @@ class Checkpointer:
     def meta(self, step: int | None = None) -> dict[str, Any]:
         """The JSON record saved with `step` (default: the latest)."""
         step = self._step(step)
-        return dict(self._manager.restore(step, args=ocp.args.Composite(**{META: ocp.args.JsonRestore()}))[META])
+        self._item_folder(step, META)
+        try:
+            return dict(self._manager.restore(step, args=ocp.args.Composite(**{META: ocp.args.JsonRestore()}))[META])
+        except Exception as e:  # orbax raises many types for damaged files
+            raise self._unreadable(step, META, e) from None
+
+    def _item_folder(self, step: int, name: str) -> str:
+        path = os.path.join(self.directory, str(step), name)
+        if not os.path.isdir(path):
+            raise ConfigError(f"checkpoint {self.directory} step {step} has no item '{name}' (an incomplete or "
+                              f"damaged checkpoint, or not one of this kind)")
+        return path
+
+    def _unreadable(self, step: int, name: str, error: Exception | None = None) -> ConfigError:
+        why = f" ({type(error).__name__}: {str(error).splitlines()[0][:200]})" if error else ""
+        return ConfigError(f"checkpoint {self.directory} step {step}: item '{name}' cannot be read{why}; the "
+                           f"checkpoint is damaged: restore it from a copy or train again")
 
     def _saved_shapes(self, step: int, name: str) -> dict[str, tuple[int, ...]]:
         """Shapes of item `name` of `step`, from orbax's metadata alone (no array is read).
@@ -117,11 +133,15 @@ class Checkpointer:
         Read from the item's folder rather than `CheckpointManager.item_metadata`, which only
         knows items whose handler this manager has already used (not so in a fresh process).
         """
-        path = os.path.join(self.directory, str(step), name)
-        if not os.path.isdir(path):
-            raise ConfigError(f"checkpoint {self.directory} step {step} has no item '{name}'")
-        metadata = ocp.StandardCheckpointer().metadata(path).item_metadata
-        return _shapes(metadata.tree if hasattr(metadata, "tree") else metadata)
+        path = self._item_folder(step, name)
+        try:
+            metadata = ocp.StandardCheckpointer().metadata(path).item_metadata
+            shapes = _shapes(metadata.tree if hasattr(metadata, "tree") else metadata)
+        except Exception as e:  # orbax raises many types for damaged files
+            raise self._unreadable(step, name, e) from None
+        if not shapes:  # what orbax gives for a truncated metadata file, not a config mismatch
+            raise self._unreadable(step, name)
+        return shapes
 
     def restore(self, targets: Mapping[str, Any], step: int | None = None) -> dict[str, Any]:
         """Restore the named items into the structure of `targets` (concrete or abstract states).
@@ -142,7 +162,10 @@ class Checkpointer:
             abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype,
                                                                    sharding=getattr(x, "sharding", None) or here), tree)
             args[name] = ocp.args.StandardRestore(abstract)
-        restored = self._manager.restore(step, args=ocp.args.Composite(**args))
+        try:
+            restored = self._manager.restore(step, args=ocp.args.Composite(**args))
+        except Exception as e:  # orbax raises many types for damaged files
+            raise self._unreadable(step, "/".join(targets), e) from None
         out = {}
         for name, target in targets.items():
             if isinstance(target, nnx.State):

@@ -39,7 +39,7 @@ from rmjax.actions import ActionStats
 from rmjax.checkpoint import Checkpointer
 from rmjax.errors import ConfigError
 from rmjax.fileio import (append_json_line, atomic_write_figure, atomic_write_json, read_json, read_json_lines,
-                          truncate_json_lines)
+                          require_folder, truncate_json_lines)
 from rmjax.models.policy import Policy, PolicyConfig, count_params
 
 CONFIG_FILE = "config.json"
@@ -153,6 +153,7 @@ def check_run_dir(run_dir: str, resolved: Mapping[str, Any]) -> bool:
     Raises `ConfigError` (touching nothing) when it holds another configuration, or checkpoints
     without a config file.
     """
+    require_folder(run_dir, "--out")
     path = os.path.join(run_dir, CONFIG_FILE)
     if os.path.exists(path):
         old = read_json(path, "use a new --out")
@@ -228,10 +229,15 @@ def train(run_dir: str, policy: PolicyConfig, cfg: TrainConfig, batches: Iterato
     optimizer = nnx.Optimizer(model, cfg.optimizer(), wrt=nnx.Param)
     ckpt = Checkpointer(os.path.join(run_dir, CHECKPOINT_DIR), max_to_keep=cfg.max_to_keep)
     start = ckpt.latest_step() or 0
+    # Per-step metrics since the last log line: saved with each checkpoint, so the first line after
+    # a resume averages the same steps as an uninterrupted run's (checkpoint_every need not divide
+    # by log_every).
+    window: list[dict[str, Any]] = []
     if start:
         restored = ckpt.restore({"model": nnx.state(model), "optimizer": nnx.state(optimizer)}, start)
         nnx.update(model, restored["model"])
         nnx.update(optimizer, restored["optimizer"])
+        window = [{k: np.asarray(v, np.float32) for k, v in m.items()} for m in ckpt.meta(start).get("log_window", [])]
     metrics_path = os.path.join(run_dir, METRICS_FILE)
     truncate_json_lines(metrics_path, start)  # lines after the checkpoint (or all, with none) are logged again
     params = count_params(model)
@@ -243,14 +249,15 @@ def train(run_dir: str, policy: PolicyConfig, cfg: TrainConfig, batches: Iterato
     meta = checkpoint_meta(policy, stats, resolved)
     schedule = cfg.schedule()
 
-    def save(step, state):
+    def save(step, state, window):
         # The merged modules share the state's arrays; the save finishes before the next step donates them.
         model_now, optimizer_now = nnx.merge(graphdef, state)
-        ckpt.save(step, {"model": nnx.state(model_now), "optimizer": nnx.state(optimizer_now)}, meta)
+        pending = [{k: np.asarray(v).tolist() for k, v in m.items()} for m in jax.device_get(window)]
+        ckpt.save(step, {"model": nnx.state(model_now), "optimizer": nnx.state(optimizer_now)},
+                  {**meta, "log_window": pending})
         plot_loss(run_dir)
 
     stream = batches(start) if callable(batches) else batches
-    window: list[dict[str, jax.Array]] = []
     bar = tqdm(total=cfg.steps, initial=start, disable=not progress, desc="policy train", unit="step",
                dynamic_ncols=True)
     t0 = time.perf_counter()
@@ -277,7 +284,7 @@ def train(run_dir: str, policy: PolicyConfig, cfg: TrainConfig, batches: Iterato
                 bar.set_postfix(loss=f"{row['loss']:.3f}")
             bar.update(1)
             if done % cfg.checkpoint_every == 0 or done == cfg.steps:
-                save(done, state)
+                save(done, state, window)
     finally:
         bar.close()
         ckpt.close()

@@ -2,9 +2,12 @@
 
 import argparse
 import contextlib
+import dataclasses
 import io
+import itertools
 import json
 import os
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -177,6 +180,27 @@ def test_resume_continues_the_step_count(tmp_path):
     assert again["resumed_from"] == STEPS and again["final_loss"] == summary["final_loss"]
 
 
+def test_a_resumed_run_logs_what_an_uninterrupted_one_does(tmp_path):
+    """The first line after a resume averages the same steps as an uninterrupted run's, though
+    checkpoints (every 25 steps) fall between log lines (every 10)."""
+    cfg = dataclasses.replace(TRAIN_CFG, checkpoint_every=25)
+
+    def batches_from(stop=None):
+        def make(start):  # the same batch for a step whatever the start
+            for step in itertools.count(start):
+                if step == stop:
+                    raise KeyboardInterrupt("simulated interruption")
+                yield next(random_batches(step))
+        return make
+
+    T.train(str(tmp_path / "a"), P.preset("tiny"), cfg, batches_from(), BRIDGE_V2_STATS, progress=False)
+    with pytest.raises(KeyboardInterrupt):
+        T.train(str(tmp_path / "b"), P.preset("tiny"), cfg, batches_from(stop=32), BRIDGE_V2_STATS, progress=False)
+    T.train(str(tmp_path / "b"), P.preset("tiny"), cfg, batches_from(), BRIDGE_V2_STATS, progress=False)
+    a, b = ([{k: v for k, v in row.items() if k != "time_s"} for row in T.read_metrics(str(tmp_path / d))] for d in "ab")
+    assert [r["step"] for r in b] == [10, 20, 30, 40, 50, 60] and b == a
+
+
 def test_a_finite_iterator_is_a_clear_error(tmp_path):
     short = (b for _, b in zip(range(3), random_batches(0)))
     with pytest.raises(ConfigError, match="ended after 3 batches"):
@@ -218,6 +242,18 @@ def test_mismatched_checkpoint_names_the_parameter(cli_run, tmp_path):
         load_policy(str(tmp_path / "empty"))
     with pytest.raises(ConfigError, match="does not exist"):
         load_policy(str(tmp_path / "nowhere"))
+    # Damaged checkpoints are reported as damaged, not as another config.
+    for damage, message in [("model", "item 'model' cannot be read"), ("meta", "has no item 'meta'")]:
+        copy = str(tmp_path / f"damaged_{damage}")
+        shutil.copytree(run, copy)
+        item = os.path.join(copy, "checkpoints", str(STEPS), damage)
+        if damage == "meta":
+            shutil.rmtree(item)
+        for root, _, files in os.walk(item):
+            for name in files:
+                os.truncate(os.path.join(root, name), 7)
+        with pytest.raises(ConfigError, match=message):
+            load_policy(copy)
 
 
 def test_cli_rejects_bad_flags(bridge_debug_dir, tmp_path):
@@ -227,3 +263,8 @@ def test_cli_rejects_bad_flags(bridge_debug_dir, tmp_path):
     with pytest.raises(ConfigError, match="steps"):
         cli("policy", "train", "--data-dir", bridge_debug_dir, "--out", str(tmp_path / "r"), "--steps", "0")
     assert not os.path.exists(tmp_path / "r" / "config.json")
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(ConfigError, match="--out .* is a file, not a folder"):
+        cli("policy", "train", "--data-dir", bridge_debug_dir, "--out", str(tmp_path / "f"), "--config", "tiny",
+            "--steps", "2")
+    assert (tmp_path / "f").read_text() == "x"

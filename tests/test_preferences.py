@@ -414,6 +414,12 @@ def test_held_out_loader_scores_every_group_once_with_equal_batch_counts(tmp_pat
         assert sorted(seen) == sorted({(e, s) for e in range(6) for s in range(4)})
     with pytest.raises(ConfigError, match="pad_last"):
         LoaderConfig(out, pad_last=True, drop_remainder=True)
+    # More processes than groups: some would read nothing (0 of 24 * 1 // 30), held-out or training alike.
+    for pad_last in (True, False):
+        cfg = LoaderConfig(out, groups_per_batch=1, image_size=(8, 8), num_epochs=1 if pad_last else None,
+                           drop_remainder=not pad_last, pad_last=pad_last, process_index=0, process_count=30)
+        with pytest.raises(ConfigError, match="24 groups, fewer than the 30 processes: process 0 would read none"):
+            make_loader(cfg)
 
 
 def test_skipped_episodes_are_counted_in_the_manifest(tmp_path, capsys):

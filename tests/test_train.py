@@ -20,9 +20,10 @@ from jax.sharding import PartitionSpec as P
 import toy_reward
 from data_pipeline.generate import PrefsConfig, generate
 from data_pipeline.loader import LoaderConfig, make_loader
+from rmjax.errors import ConfigError
 from rmjax.samplers import RandomSampler
 from rmjax.sharding import make_mesh
-from rmjax.train import MeshConfig, OptimConfig, TrainConfig, build_state, fit, make_train_step, resolved
+from rmjax.train import MeshConfig, OptimConfig, Run, TrainConfig, build_state, fit, make_train_step, resolved
 
 DRIVER = os.path.join(os.path.dirname(__file__), "toy_train_run.py")
 
@@ -140,6 +141,9 @@ def test_corrupt_run_config_is_exit_2(prefs, tmp_path):
     proc = run(prefs, str(out), 2, check=False)
     assert proc.returncode == 2 and "config.json cannot be read as JSON" in proc.stderr
     assert (out / "config.json").read_text() == '{"train": {"steps": 2'  # left for a person to look at
+    (tmp_path / "f").write_text("x")
+    proc = run(prefs, str(tmp_path / "f"), 2, check=False)
+    assert proc.returncode == 2 and "is a file, not a folder" in proc.stderr and (tmp_path / "f").read_text() == "x"
 
 
 def test_corrupt_checkpoint_is_reported_and_the_previous_used(prefs, reference, tmp_path):
@@ -157,7 +161,7 @@ def test_corrupt_checkpoint_is_reported_and_the_previous_used(prefs, reference, 
 
 def test_two_processes_skip_an_unreadable_checkpoint_together(tmp_path):
     """Both processes of a jax.distributed run resume from the checkpoint before an unreadable one,
-    which is moved aside once."""
+    which is moved aside once, each with its own loader position."""
     from processes import run_distributed
 
     script = os.path.join(os.path.dirname(__file__), "distributed_restore.py")
@@ -166,10 +170,34 @@ def test_two_processes_skip_an_unreadable_checkpoint_together(tmp_path):
     run_distributed(script, [[str(i), "{port}", run_dir, str(tmp_path / f"{i}.json")] for i in range(2)], timeout=120)
     seen = [json.load(open(tmp_path / f"{i}.json")) for i in range(2)]
     for i, got in enumerate(seen):
-        assert got["step"] == 1 and got["meta"] == {"step": 1}
+        assert got["step"] == 1 and got["meta"] == {"step": 1, "process_count": 2}
+        assert got["loader"] == f"process {i} after step 1"
         # Step 1's values (arange(8) + 1), this process's half of them: the data axis splits 8 by 4.
         np.testing.assert_array_equal(got["local"], np.arange(8.0)[4 * i:4 * i + 4] + 1)
         assert len(got["aside"]) == 1 and got["aside"][0].startswith("2-") and "2" not in got["left"]
+    # One process cannot take over two processes' loader positions.
+    run = Run(run_dir, {"train": {"steps": 2}}, TrainConfig(async_checkpoints=False))
+    one_device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    with pytest.raises(ConfigError, match="saved by 2 processes and this run has 1"):
+        run.restore_latest({"w": jax.ShapeDtypeStruct((8,), np.float32, sharding=one_device)})
+    run.close()
+
+
+def test_two_processes_resume_each_at_its_own_loader_position(prefs, tmp_path):
+    """A two-process run resumed from an earlier checkpoint redoes the same steps on the same data:
+    each process's loader reads its own slice, so each must get back its own position."""
+    from processes import run_distributed
+
+    script = os.path.join(os.path.dirname(__file__), "distributed_fit.py")
+    run_dir = str(tmp_path / "run")
+    for phase in ("first", "resume"):
+        run_distributed(script, [[str(i), "{port}", prefs, run_dir, phase, str(tmp_path / f"{phase}{i}.json")]
+                                 for i in range(2)], timeout=180)
+    first, resumed = (json.load(open(tmp_path / f"{phase}0.json")) for phase in ("first", "resume"))
+    assert first["step"] == resumed["step"] == 4
+    for key in ("loss", "pairwise_accuracy", "pairs", "grad_norm"):
+        np.testing.assert_allclose(resumed[key], first[key], rtol=1e-6, err_msg=key)
+    assert len(os.listdir(os.path.join(run_dir, "unreadable_checkpoints"))) == 1
 
 
 def test_other_config_in_existing_run_is_exit_2(prefs, reference):
