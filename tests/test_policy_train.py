@@ -182,23 +182,22 @@ def test_resume_continues_the_step_count(tmp_path):
 
 def test_a_resumed_run_logs_what_an_uninterrupted_one_does(tmp_path):
     """The first line after a resume averages the same steps as an uninterrupted run's, though
-    checkpoints (every 25 steps) fall between log lines (every 10)."""
-    cfg = dataclasses.replace(TRAIN_CFG, checkpoint_every=25)
+    checkpoints (steps 27, 54, 60) fall between log lines (every 10)."""
+    cfg = dataclasses.replace(TRAIN_CFG, checkpoint_every=27)
+    run = str(tmp_path / "run")
 
-    def batches_from(stop=None):
-        def make(start):  # the same batch for a step whatever the start
-            for step in itertools.count(start):
-                if step == stop:
-                    raise KeyboardInterrupt("simulated interruption")
-                yield next(random_batches(step))
-        return make
+    def batches(start):  # the same batch for a step whatever the start
+        return (next(random_batches(step)) for step in itertools.count(start))
 
-    T.train(str(tmp_path / "a"), P.preset("tiny"), cfg, batches_from(), BRIDGE_V2_STATS, progress=False)
-    with pytest.raises(KeyboardInterrupt):
-        T.train(str(tmp_path / "b"), P.preset("tiny"), cfg, batches_from(stop=32), BRIDGE_V2_STATS, progress=False)
-    T.train(str(tmp_path / "b"), P.preset("tiny"), cfg, batches_from(), BRIDGE_V2_STATS, progress=False)
-    a, b = ([{k: v for k, v in row.items() if k != "time_s"} for row in T.read_metrics(str(tmp_path / d))] for d in "ab")
-    assert [r["step"] for r in b] == [10, 20, 30, 40, 50, 60] and b == a
+    def logged():
+        return [{k: v for k, v in row.items() if k != "time_s"} for row in T.read_metrics(run)]
+
+    T.train(run, P.preset("tiny"), cfg, batches, BRIDGE_V2_STATS, progress=False)
+    uninterrupted = logged()
+    # As if killed before the last checkpoint: the rerun resumes from 54, with steps 51-54 not logged yet.
+    shutil.rmtree(os.path.join(run, "checkpoints", str(STEPS)))
+    assert T.train(run, P.preset("tiny"), cfg, batches, BRIDGE_V2_STATS, progress=False)["resumed_from"] == 54
+    assert [r["step"] for r in logged()] == [10, 20, 30, 40, 50, 60] and logged() == uninterrupted
 
 
 def test_a_finite_iterator_is_a_clear_error(tmp_path):
