@@ -26,7 +26,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 
-from rmjax.errors import ConfigError
+from rmjax.errors import ConfigError, brief
 
 META = "meta"
 
@@ -123,7 +123,7 @@ class Checkpointer:
         return path
 
     def _unreadable(self, step: int, name: str, error: Exception | None = None) -> ConfigError:
-        why = f" ({type(error).__name__}: {str(error).splitlines()[0][:200]})" if error else ""
+        why = f" ({brief(error)})" if error else ""
         return ConfigError(f"checkpoint {self.directory} step {step}: item '{name}' cannot be read{why}; the "
                            f"checkpoint is damaged: restore it from a copy or train again")
 

@@ -9,6 +9,13 @@ from __future__ import annotations
 EXIT_USER_ERROR = 2
 
 
+def brief(error: BaseException) -> str:
+    """`Type: first line of the message` (at most 200 characters of it), for a one-line report of a
+    library's exception; an empty message gives just the type's name and the colon."""
+    lines = str(error).splitlines()
+    return f"{type(error).__name__}: {lines[0][:200] if lines else ''}"
+
+
 class UserError(Exception):
     """Bad input that the user can fix: a wrong flag, a malformed file, a mismatched checkpoint."""
 

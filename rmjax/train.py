@@ -35,7 +35,7 @@ from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from rmjax import config as config_lib
-from rmjax.errors import ConfigError, UserError
+from rmjax.errors import ConfigError, UserError, brief
 from rmjax.fileio import (append_json_line, atomic_write_bytes, atomic_write_text, read_json, require_folder,
                           truncate_json_lines)
 from rmjax.losses import grouped_margin_bradley_terry, rmse_regression
@@ -217,7 +217,7 @@ class Run:
                 items = {"state": ocp.args.StandardRestore(abstract_state), "meta": ocp.args.JsonRestore()}
                 restored = self.manager.restore(step, args=ocp.args.Composite(**items))
             except Exception as e:  # orbax raises many types for damaged files
-                self._move_aside(step, f"{type(e).__name__}: {str(e).splitlines()[0][:200]}")
+                self._move_aside(step, brief(e))
                 continue
             meta, path = restored["meta"], self._loader_path(step)
             saved_by = meta.get("process_count", 1)

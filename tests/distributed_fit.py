@@ -11,7 +11,7 @@ import json
 import os
 import sys
 
-pid, port, prefs, run_dir, phase, out = int(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5], sys.argv[6]
+pid, (port, prefs, run_dir, phase, out) = int(sys.argv[1]), sys.argv[2:7]
 os.environ["JAX_PLATFORMS"] = "cpu"
 sys.path.insert(0, os.path.dirname(__file__))
 
@@ -22,16 +22,14 @@ jax.distributed.initialize(f"127.0.0.1:{port}", num_processes=2, process_id=pid)
 from jax.experimental import multihost_utils  # noqa: E402
 
 import toy_reward  # noqa: E402
+from damage import truncate_files  # noqa: E402
 from data_pipeline.loader import LoaderConfig, make_loader  # noqa: E402
 from rmjax.train import TrainConfig, fit, resolved  # noqa: E402
 
 cfg = TrainConfig(steps=4, groups_per_batch=8, checkpoint_every=2, log_every=1, async_checkpoints=False)
 loader = LoaderConfig(prefs, groups_per_batch=4, image_size=(8, 8), vocab_size=toy_reward.V, seed=1)
 if phase == "resume" and pid == 0:
-    for root, _, files in os.walk(os.path.join(run_dir, "checkpoints", "4", "state")):
-        for name in files:
-            with open(os.path.join(root, name), "r+b") as f:
-                f.truncate(7)
+    truncate_files(os.path.join(run_dir, "checkpoints", "4", "state"))
 multihost_utils.sync_global_devices(f"{phase}: ready")
 last = fit(toy_reward.task(), cfg, run_dir, resolved(cfg, loader=loader), lambda: iter(make_loader(loader)),
            progress=False)

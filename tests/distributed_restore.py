@@ -23,6 +23,7 @@ import numpy as np  # noqa: E402
 from jax.experimental import multihost_utils  # noqa: E402
 from jax.sharding import NamedSharding, PartitionSpec as P  # noqa: E402
 
+from damage import truncate_files  # noqa: E402
 from rmjax.sharding import make_mesh  # noqa: E402
 from rmjax.train import Run, TrainConfig  # noqa: E402
 
@@ -41,10 +42,7 @@ for step in (1, 2):
 run.manager.wait_until_finished()
 multihost_utils.sync_global_devices("saved")
 if pid == 0:
-    for root, _, files in os.walk(os.path.join(run_dir, "checkpoints", "2", "state")):
-        for name in files:
-            with open(os.path.join(root, name), "r+b") as f:
-                f.truncate(7)
+    truncate_files(os.path.join(run_dir, "checkpoints", "2", "state"))
 multihost_utils.sync_global_devices("truncated")
 
 abstract = {"w": jax.ShapeDtypeStruct((8,), jnp.float32, sharding=sharding)}

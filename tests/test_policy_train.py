@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from damage import truncate_files
 from data_pipeline.bc_batches import action_bins, bc_batches
 from data_pipeline.rlds import ReaderConfig
 from experiments.policy_cli import register
@@ -248,9 +249,7 @@ def test_mismatched_checkpoint_names_the_parameter(cli_run, tmp_path):
         item = os.path.join(copy, "checkpoints", str(STEPS), damage)
         if damage == "meta":
             shutil.rmtree(item)
-        for root, _, files in os.walk(item):
-            for name in files:
-                os.truncate(os.path.join(root, name), 7)
+        truncate_files(item)
         with pytest.raises(ConfigError, match=message):
             load_policy(copy)
 

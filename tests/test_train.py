@@ -18,6 +18,7 @@ from flax import nnx
 from jax.sharding import PartitionSpec as P
 
 import toy_reward
+from damage import truncate_files
 from data_pipeline.generate import PrefsConfig, generate
 from data_pipeline.loader import LoaderConfig, make_loader
 from rmjax.errors import ConfigError
@@ -149,10 +150,7 @@ def test_corrupt_run_config_is_exit_2(prefs, tmp_path):
 def test_corrupt_checkpoint_is_reported_and_the_previous_used(prefs, reference, tmp_path):
     out = str(tmp_path / "run")
     shutil.copytree(reference, out)
-    for root, _, files in os.walk(os.path.join(out, "checkpoints", "12", "state")):
-        for name in files:
-            with open(os.path.join(root, name), "r+b") as f:
-                f.truncate(7)
+    truncate_files(os.path.join(out, "checkpoints", "12", "state"))
     # Asking for the same 12 steps: 12 cannot be read, so training resumes from 10 and redoes 11-12.
     proc = run(prefs, out, 12)
     assert "checkpoint 12" in proc.stderr and "cannot be restored" in proc.stderr
