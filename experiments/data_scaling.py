@@ -14,7 +14,9 @@ CPU, a compile of a minute or more per task and selector), next to the greedy po
 plotted against n on a log axis.
 
 Rerunning the same command resumes: written subsets are kept, finished training runs are not
-trained again. Writes OUT/data_scaling.json, OUT/data_scaling.png, OUT/report.md, OUT/config.json.
+trained again, and points measured before (OUT/points/n.json, for the same config, subset and
+held-out shards) are not measured again. Writes OUT/data_scaling.json, OUT/data_scaling.png,
+OUT/report.md, OUT/config.json.
 """
 
 from __future__ import annotations
@@ -104,14 +106,14 @@ def write_subset(prefs: str, out: str, records: list[bytes], counts: np.ndarray,
     preference folder `out` the loader reads: one shard, its manifest, stats.json and config.json."""
     take = int(np.searchsorted(np.cumsum(counts), budget) + 1) if counts.sum() >= budget else len(records)
     chosen = records[:take]
-    summary = {"groups": take, "comparisons": int(counts[:take].sum()), "budget": budget,
-               "capped": bool(counts.sum() < budget)}
     # What the subset is made of, so a rerun into the same OUT reuses it (and the verifier trained
     # on it) only when it is the same subset, not one of other preferences or another seed.
     h = hashlib.sha256()
     for r in chosen:
         h.update(len(r).to_bytes(8, "little") + r)
     source = {"subset_of": os.path.abspath(prefs), "records_sha256": h.hexdigest()}
+    summary = {"groups": take, "comparisons": int(counts[:take].sum()), "budget": budget,
+               "capped": bool(counts.sum() < budget), "records_sha256": source["records_sha256"]}
     manifest_path = shards.manifest_path(out, 0, 1)
     if os.path.exists(manifest_path):
         existing = shards.load_manifest(manifest_path)
@@ -175,6 +177,25 @@ def closed_loop_success(cfg: DataScalingConfig, verifier: str | None, selector: 
             "per_task": {t: m[selector]["success_rate"] for t, m in metrics.items()}}
 
 
+def _point_key(resolved: dict, subset: dict, steps: int, heldout_path: str) -> dict:
+    """Everything a measured point depends on: the config (but the other sizes), this size's steps,
+    the records of its subset, and the held-out shards (by the digests their manifests record)."""
+    held = [s["sha256"] for m in shards.all_manifests(heldout_path) for s in m["shards"]]
+    key = {**{k: v for k, v in resolved.items() if k not in ("sizes", "steps")}, "steps": steps,
+           "records_sha256": subset["records_sha256"], "heldout_shards": held}
+    return json.loads(json.dumps(key))  # as it reads back from the file (tuples become lists)
+
+
+def _finished_point(path: str, key: dict, run: str) -> dict | None:
+    """The point measured by an earlier run of this command, if it measured the same thing and its
+    verifier's last checkpoint is still there; else None (measure it again)."""
+    if not os.path.exists(path):
+        return None
+    saved = read_json(path, "delete it to measure the point again")
+    done = os.path.isdir(os.path.join(run, "checkpoints", str(key["steps"])))
+    return saved["point"] if saved.get("key") == key and done else None
+
+
 def run_scaling(cfg: DataScalingConfig, out: str, progress: bool = True, command: list[str] | None = None) -> dict:
     from experiments.verifier_report import load_heldout, load_verifier
     from experiments.verifier_metrics import pairwise_report
@@ -198,6 +219,14 @@ def run_scaling(cfg: DataScalingConfig, out: str, progress: bool = True, command
         steps = cfg.steps_for(list(cfg.sizes).index(size))
         subset = write_subset(cfg.prefs, os.path.join(out, f"prefs-{size}"), records, counts, size)
         run = os.path.join(out, f"verifier-{size}")
+        # Each point is saved when measured: a rerun after a stop (or with more --sizes) measures
+        # only the points not done, which with --sim-envs is minutes of closed loop a point.
+        key, saved = _point_key(resolved, subset, steps, cfg.heldout), os.path.join(out, "points", f"{size}.json")
+        point = _finished_point(saved, key, run)
+        if point is not None:
+            print(f"data_scaling: {size} comparisons: measured before ({saved})", file=sys.stderr)
+            points.append(point)
+            continue
         print(f"data_scaling: {size} comparisons -> {subset['groups']} groups ({subset['comparisons']} comparisons"
               f"{', capped' if subset['capped'] else ''}), {steps} steps", file=sys.stderr)
         last = train_verifier(cfg, os.path.join(out, f"prefs-{size}"), run, steps)
@@ -207,6 +236,8 @@ def run_scaling(cfg: DataScalingConfig, out: str, progress: bool = True, command
                  "heldout": pairwise_report(rewards, heldout.nrmse, heldout.valid, cfg.delta_threshold, cfg.seed)}
         if cfg.sim_envs:
             point["closed_loop"] = closed_loop_success(cfg, run, "robomonkey", os.path.join(out, f"sim-{size}"))
+        os.makedirs(os.path.dirname(saved), exist_ok=True)
+        atomic_write_json(saved, {"key": key, "point": point})
         points.append(point)
     result = {"points": points, "heldout_groups": heldout.size, "train_groups_available": len(records),
               "train_comparisons_available": int(counts.sum()), "greedy_closed_loop": baseline,

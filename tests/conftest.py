@@ -35,11 +35,13 @@ def bridge_debug_dir() -> str:
 # worker process, where `make_env` and `Env.jit` keep the compiled reset and step (the step is about a
 # minute of compiling on a CPU, paid twice when two workers compile the same program at once).
 MJX_MODULES = ("test_sim_env", "test_sim_oracle", "test_sim_expert", "test_sim_export", "test_sim_render")
+# Likewise the modules that run PyTorch and transformers: importing them is ~12 s a process on CI.
+TORCH_MODULES = ("test_convert_llava", "test_bench_peers")
 # Units are handed out in collection order as workers free up; the longest first keeps the two
 # workers finishing together (longest-processing-time order; the longest here, by --durations on a
 # 2-core machine like CI).
 LONGEST_FIRST = ("mjx", "test_train", "test_bench_counts", "test_verifier_model", "test_preferences",
-                 "test_convert_llava", "test_verifier_report")
+                 "torch", "test_verifier_report")
 
 
 def _module(item) -> str:
@@ -47,7 +49,8 @@ def _module(item) -> str:
 
 
 def _unit(item) -> str:
-    return "mjx" if _module(item) in MJX_MODULES else _module(item)
+    module = _module(item)
+    return "mjx" if module in MJX_MODULES else "torch" if module in TORCH_MODULES else module
 
 
 def pytest_collection_modifyitems(config, items):

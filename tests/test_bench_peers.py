@@ -5,9 +5,6 @@ session's run. Timings are not checked, only that each step ran as configured an
 
 import json
 import math
-import os
-import subprocess
-import sys
 
 import pytest
 
@@ -15,13 +12,15 @@ pytest.importorskip("torch")
 pytest.importorskip("transformers")
 pytest.importorskip("peft")
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def peer(tmp_path, *args) -> dict:
+    """One `bench_peers.py` call, in this process: the suite runs it as a script, but starting one
+    re-imports torch and transformers (about 12 s of a 2-core CI machine's time, for each call)."""
+    from experiments import bench_peers
+
     out = tmp_path / "peer.json"
-    subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "bench_peers.py"), *args, "--out", str(out)],
-                   check=True, cwd=ROOT, capture_output=True, timeout=300)
+    assert bench_peers.main([*args, "--out", str(out)]) == 0
     return json.loads(out.read_text())
 
 

@@ -271,7 +271,7 @@ def test_verifier_scorer_and_continued_training(hf, tmp_path):
     images, prompt, tokens = _inputs(cfg, k=4)
     raw = actions.decode(tokens[:1], cfg.vocab_size)
     score = verifier_scorer(run, actions.BRIDGE_V2_STATS, INSTRUCTIONS[0])
-    got = np.asarray(score({"image": images[:1]}, None, raw))
+    got = np.asarray(jax.jit(score)({"image": images[:1]}, None, raw))  # jitted, as the selectors call it
     want = np.asarray(model(images[:1], V.prompt_builder(cfg.tokenizer, cfg.vocab_size)(INSTRUCTIONS[:1]),
                             actions.encode(raw, cfg.vocab_size)))
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 
 import numpy as np
 
@@ -42,14 +43,24 @@ def test_two_sizes_end_to_end(tmp_path, capsys):
     md = open(os.path.join(out, "report.md")).read()
     assert "| 1000 (capped) | 16 | 96 | 2 |" in md and "python -m experiments.data_scaling" in md
 
-    # Rerunning the same command resumes: nothing is trained again, the numbers are the same.
+    # Rerunning the same command resumes: nothing is trained or measured again, the numbers are the same.
     mtimes = {p["run"]: os.path.getmtime(os.path.join(p["run"], "metrics.jsonl")) for p in result["points"]}
     assert data_scaling.main(argv) == 0
-    capsys.readouterr()
+    assert capsys.readouterr().err.count("measured before") == 2
     with open(os.path.join(out, "data_scaling.json")) as f:
         again = json.load(f)
-    assert [p["heldout"] for p in again["points"]] == [p["heldout"] for p in result["points"]]
+    assert again["points"] == result["points"]
     assert all(os.path.getmtime(os.path.join(r, "metrics.jsonl")) == t for r, t in mtimes.items())
+    # Other training settings miss the saved points and reach the run's own check: refused.
+    assert data_scaling.main(argv + ["--lr", "0.01"]) == 2
+    assert "use a new --run" in capsys.readouterr().err
+    # A saved point is used only for the same settings and while its verifier's last checkpoint is there.
+    saved = os.path.join(out, "points", "1000.json")
+    key = json.load(open(saved))["key"]
+    assert data_scaling._finished_point(saved, key, big["run"]) == big
+    assert data_scaling._finished_point(saved, {**key, "delta_threshold": 0.3}, big["run"]) is None
+    shutil.rmtree(os.path.join(big["run"], "checkpoints", "2"))
+    assert data_scaling._finished_point(saved, key, big["run"]) is None
 
     # The same OUT with other preferences would report the old verifiers as the new ones: refused.
     other = make_prefs(str(tmp_path / "other"), groups=16, seed=5)
