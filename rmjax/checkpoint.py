@@ -29,6 +29,20 @@ from flax import nnx
 from rmjax.errors import ConfigError, brief
 
 META = "meta"
+# Orbax saves a replicated jax.Array by splitting it among its replicas, one eager slice op (and its
+# compile) per replica and shape. For a model's many small arrays (norm scales, biases, adapters) the
+# ops cost more than the writes: the tiny verifier's first train-state save on 8 CPU devices took
+# 5.9 s that way and 0.7 s with only slices of 1 MiB and up split (later saves: 1.2 s and 0.5 s;
+# the 2-core CI-like machine, 2026-12-18). Big replicated arrays are still split among replicas.
+MIN_REPLICA_SLICE_BYTES = 1 << 20
+
+
+def checkpoint_manager(directory: str, options: ocp.CheckpointManagerOptions | None = None) -> ocp.CheckpointManager:
+    """An orbax CheckpointManager over `directory`, saving jax.Arrays with the settings above
+    (orbax reads them from its global type-handler registry, so they are registered here)."""
+    handler = ocp.type_handlers.ArrayHandler(min_slice_bytes_for_replica_parallel=MIN_REPLICA_SLICE_BYTES)
+    ocp.type_handlers.register_type_handler(jax.Array, handler, override=True)
+    return ocp.CheckpointManager(directory, options=options)
 
 
 def _to_tree(state: Any) -> Any:
@@ -77,7 +91,7 @@ class Checkpointer:
         if not create and not os.path.isdir(self.directory):
             raise ConfigError(f"no checkpoint directory at {self.directory}")
         options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=create)
-        self._manager = ocp.CheckpointManager(self.directory, options=options)
+        self._manager = checkpoint_manager(self.directory, options)
 
     def latest_step(self) -> int | None:
         return self._manager.latest_step()

@@ -35,6 +35,7 @@ from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from rmjax import config as config_lib
+from rmjax.checkpoint import checkpoint_manager
 from rmjax.errors import ConfigError, UserError, brief
 from rmjax.fileio import (append_json_line, atomic_write_bytes, atomic_write_text, read_json, require_folder,
                           truncate_json_lines)
@@ -185,7 +186,7 @@ class Run:
         atomic_write_text(path, json.dumps(resolved, indent=2, sort_keys=True) + "\n")
         options = ocp.CheckpointManagerOptions(max_to_keep=cfg.keep_checkpoints,
                                                enable_async_checkpointing=cfg.async_checkpoints)
-        self.manager = ocp.CheckpointManager(os.path.join(self.dir, "checkpoints"), options=options)
+        self.manager = checkpoint_manager(os.path.join(self.dir, "checkpoints"), options)
         self.metrics = os.path.join(self.dir, "metrics.jsonl")
 
     def save(self, step: int, state, loader_state: bytes, meta: dict) -> None:
@@ -462,7 +463,7 @@ def restore_newest(run_dir: str, abstract_state):
     if not os.path.isdir(folder):
         raise ConfigError(f"{run_dir!r} has no checkpoints (train one with 'rmjax verifier train' or convert one "
                           f"with 'rmjax convert llava')")
-    manager = ocp.CheckpointManager(folder)
+    manager = checkpoint_manager(folder)
     try:
         for step in sorted(manager.all_steps(), reverse=True):
             try:

@@ -261,3 +261,27 @@ def test_two_processes_match_one(prefs, tmp_path):
     two, single = json.load(open(tmp_path / "two.json")), json.load(open(tmp_path / "one.json"))
     for key in ("loss", "grad_norm", "pairwise_accuracy", "pairs"):
         np.testing.assert_allclose(two[key], single[key], rtol=1e-5)
+
+
+def test_checkpoints_of_replicated_and_sharded_arrays_read_back_exactly(tmp_path):
+    """On 8 devices: arrays too small to split among their replicas (written whole), a replicated one
+    big enough to split (8 slices of 1 MiB), and a sharded one; each must read back bit for bit."""
+    from jax.sharding import NamedSharding
+
+    from rmjax.checkpoint import MIN_REPLICA_SLICE_BYTES, checkpoint_manager
+
+    mesh = make_mesh(data=8)
+    rng = np.random.default_rng(0)
+    big = MIN_REPLICA_SLICE_BYTES * 8 // 4  # float32 elements: exactly the smallest split size
+    host = {"norm": rng.normal(size=(16,)), "bias": rng.normal(size=(3, 5)), "big": rng.normal(size=(big,)),
+            "sharded": rng.normal(size=(8, 64))}
+    specs = {"norm": P(), "bias": P(), "big": P(), "sharded": P("data")}
+    state = {k: jax.device_put(v.astype(np.float32), NamedSharding(mesh, specs[k])) for k, v in host.items()}
+    manager = checkpoint_manager(str(tmp_path / "ckpt"), ocp.CheckpointManagerOptions(enable_async_checkpointing=False))
+    manager.save(1, args=ocp.args.Composite(state=ocp.args.StandardSave(state)), force=True)
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), state)
+    back = manager.restore(1, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
+    manager.close()
+    for k, v in host.items():
+        np.testing.assert_array_equal(np.asarray(back[k]), v.astype(np.float32), err_msg=k)
+        assert back[k].sharding == state[k].sharding, k
