@@ -35,13 +35,15 @@ def bridge_debug_dir() -> str:
 # worker process, where `make_env` and `Env.jit` keep the compiled reset and step (the step is about a
 # minute of compiling on a CPU, paid twice when two workers compile the same program at once).
 MJX_MODULES = ("test_sim_env", "test_sim_oracle", "test_sim_expert", "test_sim_export", "test_sim_render")
-# Likewise the modules that run PyTorch and transformers: importing them is ~12 s a process on CI.
+# Likewise the modules that run PyTorch and transformers: importing them takes ~12 s a process here.
 TORCH_MODULES = ("test_convert_llava", "test_bench_peers")
 # Units are handed out in collection order as workers free up; the longest first keeps the two
-# workers finishing together (longest-processing-time order; the longest here, by --durations on a
-# 2-core machine like CI).
-LONGEST_FIRST = ("mjx", "test_train", "test_bench_counts", "test_verifier_model", "test_preferences",
-                 "torch", "test_verifier_report")
+# workers finishing together (longest-processing-time order, by --durations of a clean clone on this
+# 2-core machine, 2026-12-18: mjx ~250 s, test_bench_counts 165, torch 130, test_verifier_model 125,
+# test_policy_train 70, test_verifier_report 70, ...). test_train is ~250 s with the Bridge set
+# beside the checkout and ~12 s without (CI), so it goes early either way.
+LONGEST_FIRST = ("mjx", "test_train", "test_bench_counts", "torch", "test_verifier_model", "test_policy_train",
+                 "test_verifier_report", "test_preferences", "test_cpu_linalg", "test_data_scaling")
 
 
 def _module(item) -> str:
