@@ -5,6 +5,7 @@ The reference is a tiny random `LlavaForConditionalGeneration` built from a conf
 saved with `save_pretrained`; transformers and peft run on PyTorch (test-only dependencies).
 """
 
+import functools
 import json
 import os
 import shutil
@@ -133,16 +134,24 @@ def _hf_last_hidden(model, ids, pixels_nhwc):
     return out.last_hidden_state[0, -1].numpy()
 
 
+# Our model's calls, compiled: one program each, where eager calls compile every op on its own.
+_rewards = nnx.jit(lambda m, im, p, a: m(im, p, a))
+
+
+@functools.partial(nnx.jit, static_argnames="at")
+def _hidden(model, pixels, ids, at):
+    img = model.projector(model.vit(pixels))[0]
+    emb = model.decoder.embed(ids)
+    x = jnp.concatenate([emb[:at], img.astype(emb.dtype), emb[at:]])[None]
+    t = x.shape[1]
+    return model.decoder(x, jnp.arange(t)[None], jnp.ones((1, t), bool))[0, -1]
+
+
 def _our_last_hidden(model, prompt, row, tokens, pixels_nhwc):
     """Our model on the same pixels (preprocessing bypassed) and the same sequence, no cache."""
     ids = full_sequence_ids(prompt, row, tokens, image_id=-1)
     at = int(np.flatnonzero(ids == -1)[0])
-    img = model.projector(model.vit(jnp.asarray(pixels_nhwc)))[0]
-    emb = model.decoder.embed(jnp.asarray(np.delete(ids, at)))
-    x = jnp.concatenate([emb[:at], img.astype(emb.dtype), emb[at:]])[None]
-    t = x.shape[1]
-    h = model.decoder(x, jnp.arange(t)[None], jnp.ones((1, t), bool))
-    return np.asarray(h[0, -1])
+    return np.asarray(_hidden(model, jnp.asarray(pixels_nhwc), jnp.asarray(np.delete(ids, at)), at=at))
 
 
 def _inputs(cfg, seed=0, k=3):
@@ -163,7 +172,7 @@ def _check_parity(reference, model, cfg, head=None):
     ours = _our_last_hidden(model, prompt, 0, tokens[0, 0], pixels)
     theirs = _hf_last_hidden(reference, _hf_ids(prompt, 0, tokens[0, 0], n_image), pixels)
     assert _rel(ours, theirs) <= 1e-4
-    rewards = np.asarray(nnx.jit(lambda m, im, p, a: m(im, p, a))(model, images, prompt, tokens))
+    rewards = np.asarray(_rewards(model, images, prompt, tokens))
     expected = np.zeros_like(rewards)
     pix = np.asarray(preprocess_images(images, 28))
     for g in range(len(INSTRUCTIONS)):
@@ -272,8 +281,8 @@ def test_verifier_scorer_and_continued_training(hf, tmp_path):
     raw = actions.decode(tokens[:1], cfg.vocab_size)
     score = verifier_scorer(run, actions.BRIDGE_V2_STATS, INSTRUCTIONS[0])
     got = np.asarray(jax.jit(score)({"image": images[:1]}, None, raw))  # jitted, as the selectors call it
-    want = np.asarray(model(images[:1], V.prompt_builder(cfg.tokenizer, cfg.vocab_size)(INSTRUCTIONS[:1]),
-                            actions.encode(raw, cfg.vocab_size)))
+    want = np.asarray(_rewards(model, images[:1], V.prompt_builder(cfg.tokenizer, cfg.vocab_size)(INSTRUCTIONS[:1]),
+                               actions.encode(raw, cfg.vocab_size)))
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
 
     # Continued training: a new run starts from the converted weights (`rmjax verifier train --init RUN`).

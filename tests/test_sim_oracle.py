@@ -21,7 +21,8 @@ TASK = "put_carrot_on_plate"
 def setup():
     env = env_lib.make_env(TASK)
     state4 = env.jit.reset(jax.random.key(0), 4)
-    state = jax.tree_util.tree_map(lambda x: x[:2], state4)  # 2 envs
+    # 2 envs; jitted: MJX data has ~100 arrays, and eager slicing would compile a program for each.
+    state = jax.jit(lambda s: jax.tree_util.tree_map(lambda x: x[:2], s))(state4)
     ee = np.asarray(env.jit.observation(state))[:, :3]
     src = np.asarray(env.source_pose(state)[0])
     toward = src - ee
@@ -40,7 +41,7 @@ def test_oracle_lookahead_matches_stepping_each_candidate_alone_and_picks_the_be
     tried, got = env_lib.physics_jit(lambda s: oracle.scored(jax.random.key(0), {}, None, s))(state)
     np.testing.assert_array_equal(np.asarray(tried), np.asarray(cands))
     picked = argmax_pick(tried, got)
-    rows = jax.tree_util.tree_map(lambda x: jnp.repeat(x, 2, axis=0), state)  # env 0, env 0, env 1, env 1
+    rows = jax.jit(lambda s: jax.tree_util.tree_map(lambda x: jnp.repeat(x, 2, axis=0), s))(state)  # envs 0, 0, 1, 1
     flat = cands.reshape(4, 7)
     for _ in range(2):
         rows = env.jit.step(rows, flat)

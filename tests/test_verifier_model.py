@@ -155,7 +155,7 @@ def test_fused_attention_masks_and_cudnn_padding_change_nothing():
                 def f(q, k, v, sk, sv):
                     sh = None if shared is None else (sk, sv, smask)
                     return jnp.sum(fn(q, k, v, mask, sh) * weight)
-                return jax.value_and_grad(f, argnums=(0, 1, 2, 3, 4))
+                return jax.jit(jax.value_and_grad(f, argnums=(0, 1, 2, 3, 4)))  # one compile, not one per op
 
             want = loss(lambda *a: attention(*a))(q, k, v, sk, sv)
             got = loss(lambda *a: _fused_attention(*a, "xla", pad_to=pad_to))(q, k, v, sk, sv)
