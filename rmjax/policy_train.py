@@ -225,19 +225,24 @@ def train(run_dir: str, policy: PolicyConfig, cfg: TrainConfig, batches: Iterato
     if not resume:
         atomic_write_json(os.path.join(run_dir, CONFIG_FILE), resolved)
 
-    model = Policy(policy, rngs=nnx.Rngs(params=cfg.seed))
-    optimizer = nnx.Optimizer(model, cfg.optimizer(), wrt=nnx.Param)
+    def fresh():
+        model = Policy(policy, rngs=nnx.Rngs(params=cfg.seed))
+        return model, nnx.Optimizer(model, cfg.optimizer(), wrt=nnx.Param)
+
     ckpt = Checkpointer(os.path.join(run_dir, CHECKPOINT_DIR), max_to_keep=cfg.max_to_keep)
     start = ckpt.latest_step() or 0
     # Per-step metrics since the last log line: saved with each checkpoint, so the first line after
     # a resume averages the same steps as an uninterrupted run's (checkpoint_every need not divide
     # by log_every).
     window: list[dict[str, Any]] = []
-    if start:
+    if start:  # restored into the structure alone: nothing is initialized only to be overwritten
+        model, optimizer = nnx.eval_shape(fresh)
         restored = ckpt.restore({"model": nnx.state(model), "optimizer": nnx.state(optimizer)}, start)
         nnx.update(model, restored["model"])
         nnx.update(optimizer, restored["optimizer"])
         window = [{k: np.asarray(v, np.float32) for k, v in m.items()} for m in ckpt.meta(start).get("log_window", [])]
+    else:  # one compiled program; eager, every parameter's initializer compiles on its own
+        model, optimizer = nnx.jit(fresh)()
     metrics_path = os.path.join(run_dir, METRICS_FILE)
     truncate_json_lines(metrics_path, start)  # lines after the checkpoint (or all, with none) are logged again
     params = count_params(model)
