@@ -13,10 +13,9 @@ pytest.importorskip("transformers")
 pytest.importorskip("peft")
 
 
-
 def peer(tmp_path, *args) -> dict:
     """One `bench_peers.py` call, in this process: the suite runs it as a script, but starting one
-    re-imports torch and transformers (about 12 s of a 2-core CI machine's time, for each call)."""
+    re-imports torch and transformers (about 12 s on this 2-core machine, for each call)."""
     from experiments import bench_peers
 
     out = tmp_path / "peer.json"
