@@ -177,12 +177,11 @@ def closed_loop_success(cfg: DataScalingConfig, verifier: str | None, selector: 
             "per_task": {t: m[selector]["success_rate"] for t, m in metrics.items()}}
 
 
-def _point_key(resolved: dict, subset: dict, steps: int, heldout_path: str) -> dict:
+def _point_key(resolved: dict, subset: dict, steps: int, heldout_shards: list[str]) -> dict:
     """Everything a measured point depends on: the config (but the other sizes), this size's steps,
-    the records of its subset, and the held-out shards (by the digests their manifests record)."""
-    held = [s["sha256"] for m in shards.all_manifests(heldout_path) for s in m["shards"]]
+    the records of its subset, and the held-out shards (the digests their manifests record)."""
     key = {**{k: v for k, v in resolved.items() if k not in ("sizes", "steps")}, "steps": steps,
-           "records_sha256": subset["records_sha256"], "heldout_shards": held}
+           "records_sha256": subset["records_sha256"], "heldout_shards": heldout_shards}
     return json.loads(json.dumps(key))  # as it reads back from the file (tuples become lists)
 
 
@@ -207,6 +206,7 @@ def run_scaling(cfg: DataScalingConfig, out: str, progress: bool = True, command
     if cfg.policy and not os.path.isdir(cfg.policy):
         raise ConfigError(f"policy run {cfg.policy!r} does not exist")
     heldout = load_heldout(cfg.heldout, cfg.heldout_groups, cfg.seed)  # bad held-out data fails before training
+    heldout_shards = [s["sha256"] for m in shards.all_manifests(cfg.heldout) for s in m["shards"]]
     records, counts = _group_order(cfg.prefs, cfg.seed)
     os.makedirs(out, exist_ok=True)
     resolved = dataclasses.asdict(cfg)
@@ -221,7 +221,7 @@ def run_scaling(cfg: DataScalingConfig, out: str, progress: bool = True, command
         run = os.path.join(out, f"verifier-{size}")
         # Each point is saved when measured: a rerun after a stop (or with more --sizes) measures
         # only the points not done, which with --sim-envs is minutes of closed loop a point.
-        key, saved = _point_key(resolved, subset, steps, cfg.heldout), os.path.join(out, "points", f"{size}.json")
+        key, saved = _point_key(resolved, subset, steps, heldout_shards), os.path.join(out, "points", f"{size}.json")
         point = _finished_point(saved, key, run)
         if point is not None:
             print(f"data_scaling: {size} comparisons: measured before ({saved})", file=sys.stderr)
