@@ -6,18 +6,21 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 # Keep TensorFlow quiet and on the CPU; it only reads RLDS here.
 export TF_CPP_MIN_LOG_LEVEL := 2
+# Some machines (this one) set it; the venv is installed without .pyc files, so without this every
+# process, each test's CLI subprocess included, would compile what it imports from source again.
+unexport PYTHONDONTWRITEBYTECODE
 
 .PHONY: test demo venv bench-data gpu-wheels clean
 
 venv: $(STAMP)
 
-# pip byte-compiles what it installs on one core (150 of its 227 s on this 2-core machine); compileall
-# uses every core (82 s here) and skips the packages' own test folders (one of torch's is 3.12-only).
+# No byte-compiling at install: pip's (on one core) was 150 of its 227 s here, and compiling the whole
+# venv with compileall -j 0 took 40-82 s for 20,579 files, of which the suite imports 7,937. Python
+# writes each module's .pyc when it is first imported instead (see `unexport` below).
 $(STAMP): requirements.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip==26.3
 	$(PY) -m pip install --quiet --no-compile -r requirements.txt
-	$(PY) -m compileall -q -j 0 -x '/(tests?|testing)/' "$$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
