@@ -210,7 +210,11 @@ def run_scaling(cfg: DataScalingConfig, out: str, progress: bool = True, command
     records, counts = _group_order(cfg.prefs, cfg.seed)
     os.makedirs(out, exist_ok=True)
     resolved = dataclasses.asdict(cfg)
-    atomic_write_json(os.path.join(out, "config.json"), resolved)
+    # config.json describes data_scaling.json: a first run saves it before its first point, a rerun
+    # only once it has finished, so one refused for other settings leaves the old run's as it was.
+    config_path = os.path.join(out, "config.json")
+    if not os.path.exists(config_path):
+        atomic_write_json(config_path, resolved)
     points = []
     baseline = None
     if cfg.sim_envs:
@@ -242,6 +246,7 @@ def run_scaling(cfg: DataScalingConfig, out: str, progress: bool = True, command
     result = {"points": points, "heldout_groups": heldout.size, "train_groups_available": len(records),
               "train_comparisons_available": int(counts.sum()), "greedy_closed_loop": baseline,
               "provenance": provenance(resolved, command)}
+    atomic_write_json(config_path, resolved)
     atomic_write_json(os.path.join(out, "data_scaling.json"), result)
     plot(result, os.path.join(out, "data_scaling.png"))
     atomic_write_text(os.path.join(out, "report.md"), report_markdown(result, cfg))

@@ -52,8 +52,10 @@ def test_two_sizes_end_to_end(tmp_path, capsys):
     assert again["points"] == result["points"]
     assert all(os.path.getmtime(os.path.join(r, "metrics.jsonl")) == t for r, t in mtimes.items())
     # Other training settings miss the saved points and reach the run's own check: refused.
+    config = open(os.path.join(out, "config.json")).read()
     assert data_scaling.main(argv + ["--lr", "0.01"]) == 2
     assert "use a new --run" in capsys.readouterr().err
+    assert open(os.path.join(out, "config.json")).read() == config  # still the measured run's
     # A saved point is used only for the same settings and while its verifier's last checkpoint is there.
     saved = os.path.join(out, "points", "1000.json")
     key = json.load(open(saved))["key"]
@@ -66,6 +68,7 @@ def test_two_sizes_end_to_end(tmp_path, capsys):
     other = make_prefs(str(tmp_path / "other"), groups=16, seed=5)
     assert data_scaling.main([other if a == prefs else a for a in argv]) == 2
     assert "use a new --out" in capsys.readouterr().err
+    assert open(os.path.join(out, "config.json")).read() == config
 
 
 def test_bad_input_is_exit_2(tmp_path, capsys):
