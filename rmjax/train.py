@@ -8,9 +8,9 @@ on a `(data, fsdp, tensor)` mesh (`rmjax.sharding`), with parameters placed by t
 Around it, `fit` keeps a run directory that survives anything: the resolved config is checked on
 every start (a different one is an error), orbax checkpoints hold the model, optimizer, step and
 the loader's iterator state, so a re-run after `kill -9` resumes at the exact next batch and
-reaches the same parameters; SIGTERM saves and exits cleanly; a non-finite loss stops the run
-before anything is saved from it; a checkpoint that cannot be restored is reported and the one
-before it is used. Metrics go to `metrics.jsonl` and TensorBoard event files.
+reaches the same parameters; SIGTERM saves and exits cleanly (every process at one agreed step
+under jax.distributed); a non-finite loss stops the run before anything is saved from it; a
+checkpoint that cannot be restored is reported and the one before it is used. Metrics go to `metrics.jsonl` and TensorBoard event files.
 """
 
 from __future__ import annotations
@@ -256,6 +256,30 @@ class Run:
         self.manager.close()
 
 
+class _StopOnSigterm:
+    """When to save and stop after a SIGTERM. One process: at the step it arrives in. Under
+    jax.distributed, SIGTERM may reach some processes only, and one that saved and left alone would
+    leave the others waiting on it in the next collective; jax's preemption service (which installs
+    its own SIGTERM handler at `jax.distributed.initialize`, so none is installed here) tells every
+    process of it and names one step, after every process's current one, at which all of them stop."""
+
+    def __init__(self):
+        self.signal = None
+        self.distributed = jax.process_count() > 1
+        if not self.distributed:
+            self.previous = signal.signal(signal.SIGTERM, lambda signum, frame: setattr(self, "signal", signum))
+
+    def now(self, step: int) -> bool:
+        """Called by every process after every step (the preemption service needs each one)."""
+        if self.distributed:
+            return multihost_utils.reached_preemption_sync_point(step)
+        return self.signal is not None
+
+    def close(self):
+        if not self.distributed:
+            signal.signal(signal.SIGTERM, self.previous)
+
+
 def _diff(a: dict, b: dict, prefix: str = "") -> str:
     out = []
     for k in sorted(set(a) | set(b)):
@@ -383,8 +407,7 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
     train_step, batch_sh = make_train_step(task, cfg, graphdef, shardings, mesh, first)
     eval_step = make_eval_step(task, cfg, graphdef, shardings, batch_sh) if make_eval_batches else None
 
-    stop = {"signal": None}
-    previous = signal.signal(signal.SIGTERM, lambda signum, frame: stop.update(signal=signum))
+    stop = _StopOnSigterm()
     tb = _TensorBoard(os.path.join(run.dir, "tensorboard")) if primary else None
     bar = tqdm(total=cfg.steps, initial=start, unit="step", file=sys.stderr, disable=not progress, desc="train")
     schedule = lr_schedule(cfg)
@@ -426,9 +449,10 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
                 bar.set_postfix(loss=f"{record['loss']:.4f}", acc=f"{record['pairwise_accuracy']:.3f}")
                 last = record
                 t_log, groups_since = time.perf_counter(), 0
-            if done % cfg.checkpoint_every == 0 or done == cfg.steps or stop["signal"]:
+            stopping = stop.now(done)
+            if done % cfg.checkpoint_every == 0 or done == cfg.steps or stopping:
                 run.save(done, state, loader_state, {"step": done})
-            if stop["signal"]:
+            if stopping:
                 print(f"rmjax: SIGTERM: saved checkpoint {done} in {run.dir}; rerun the same command to resume",
                       file=sys.stderr)
                 break
@@ -437,7 +461,7 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
         if tb is not None:
             tb.close()
         run.close()
-        signal.signal(signal.SIGTERM, previous)
+        stop.close()
     return last
 
 

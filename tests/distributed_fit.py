@@ -4,12 +4,14 @@
 
 PHASE `first` trains 4 steps (checkpoints after steps 2 and 4). PHASE `resume` first truncates
 checkpoint 4's files, so the same command must resume from checkpoint 2, each process at its own
-loader position, and redo steps 3 and 4 on the same batches.
+loader position, and redo steps 3 and 4 on the same batches. PHASE `long` trains 40 steps at
+0.15 s a batch, long enough for a test to send a SIGTERM partway.
 """
 
 import json
 import os
 import sys
+import time
 
 pid, (port, prefs, run_dir, phase, out) = int(sys.argv[1]), sys.argv[2:7]
 os.environ["JAX_PLATFORMS"] = "cpu"
@@ -26,12 +28,18 @@ from damage import truncate_files  # noqa: E402
 from data_pipeline.loader import LoaderConfig, make_loader  # noqa: E402
 from rmjax.train import TrainConfig, fit, resolved  # noqa: E402
 
-cfg = TrainConfig(steps=4, groups_per_batch=8, checkpoint_every=2, log_every=1, async_checkpoints=False)
-loader = LoaderConfig(prefs, groups_per_batch=4, image_size=(8, 8), vocab_size=toy_reward.V, seed=1)
+cfg = TrainConfig(steps=40 if phase == "long" else 4, groups_per_batch=8, checkpoint_every=2, log_every=1,
+                  async_checkpoints=False)
+
+task = toy_reward.task()
+if phase == "long":
+    prepare = task.prepare
+    task.prepare = lambda batch: (time.sleep(0.15), prepare(batch))[1]
+loader = LoaderConfig(prefs, groups_per_batch=4, image_size=(8, 8), vocab_size=toy_reward.V, seed=1,
+                      num_epochs=None if phase == "long" else 1)
 if phase == "resume" and pid == 0:
     truncate_files(os.path.join(run_dir, "checkpoints", "4", "state"))
 multihost_utils.sync_global_devices(f"{phase}: ready")
-last = fit(toy_reward.task(), cfg, run_dir, resolved(cfg, loader=loader), lambda: iter(make_loader(loader)),
-           progress=False)
+last = fit(task, cfg, run_dir, resolved(cfg, loader=loader), lambda: iter(make_loader(loader)), progress=False)
 with open(out, "w") as f:
     json.dump({k: last[k] for k in ("step", "loss", "pairwise_accuracy", "pairs", "grad_norm")}, f)

@@ -198,6 +198,30 @@ def test_two_processes_resume_each_at_its_own_loader_position(prefs, tmp_path):
     assert len(os.listdir(os.path.join(run_dir, "unreadable_checkpoints"))) == 1
 
 
+def test_sigterm_to_one_of_two_processes_stops_both_at_one_step(prefs, tmp_path):
+    """A SIGTERM that reaches process 0 alone: both processes save the same step and exit 0 (one
+    that left alone would leave its peer waiting in the next collective), and the same command then
+    resumes the run to its end."""
+    import re
+
+    from processes import run_distributed, start_distributed, wait_all
+
+    script = os.path.join(os.path.dirname(__file__), "distributed_fit.py")
+    run_dir = str(tmp_path / "run")
+    args = [[str(i), "{port}", prefs, run_dir, "long", str(tmp_path / f"long{i}.json")] for i in range(2)]
+    procs = start_distributed(script, args)
+    deadline = time.time() + 120
+    while time.time() < deadline and all(p.poll() is None for p in procs) and not steps_saved(run_dir):
+        time.sleep(0.05)
+    procs[0].send_signal(signal.SIGTERM)
+    errs = wait_all(procs, timeout=120)
+    stopped = [re.findall(r"SIGTERM: saved checkpoint (\d+)", err) for err in errs]
+    assert stopped[0] == stopped[1] and len(stopped[0]) == 1, stopped
+    assert 2 <= int(stopped[0][0]) < 40 and max(steps_saved(run_dir)) == int(stopped[0][0])
+    run_distributed(script, args, timeout=180)
+    assert max(steps_saved(run_dir)) == 40 and json.load(open(tmp_path / "long0.json"))["step"] == 40
+
+
 def test_other_config_in_existing_run_is_exit_2(prefs, reference):
     proc = run(prefs, reference, 12, "--set", "alpha=0.5", check=False)
     assert proc.returncode == 2 and "another config" in proc.stderr and "alpha: 0.1 there vs 0.5 now" in proc.stderr
