@@ -10,7 +10,8 @@ every start (a different one is an error), orbax checkpoints hold the model, opt
 the loader's iterator state, so a re-run after `kill -9` resumes at the exact next batch and
 reaches the same parameters; SIGTERM saves and exits cleanly (every process at one agreed step
 under jax.distributed); a non-finite loss stops the run before anything is saved from it; a
-checkpoint that cannot be restored is reported and the one before it is used. Metrics go to `metrics.jsonl` and TensorBoard event files.
+checkpoint that cannot be restored is reported and the one before it is used. Metrics go to
+`metrics.jsonl` and TensorBoard event files.
 """
 
 from __future__ import annotations
