@@ -16,7 +16,7 @@ venv: $(STAMP)
 
 # No byte-compiling at install: pip's (on one core) was 150 of its 227 s here, and compiling the whole
 # venv with compileall -j 0 took 40-82 s for 20,579 files, of which the suite imports 7,937. Python
-# writes each module's .pyc when it is first imported instead (see `unexport` below).
+# writes each module's .pyc when it is first imported instead (see `unexport` above).
 $(STAMP): requirements.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip==26.3
