@@ -346,9 +346,10 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, gemm_dtype, prefix
         out["attention_check"] = {"einsum_loss": want, "loss": got, "rel": abs(got - want) / abs(want)}
         del ref
     del parts, model
-    dt, flops, loss = bench_train.time_step(step, state, batch, sz["steps"])
+    dt, flops, loss, compile_s = bench_train.time_step(step, state, batch, sz["steps"])
     comps = g * k * (k - 1) // 2 if mode == "grouped" else g * k // 2
-    out.update(step_s=dt, comparisons=comps, comparisons_per_s=comps / dt, xla_flops=flops, loss=loss)
+    out.update(step_s=dt, comparisons=comps, comparisons_per_s=comps / dt, xla_flops=flops, loss=loss,
+               compile_s=compile_s)
     return out
 
 
@@ -707,6 +708,8 @@ def rows_train(jobs_out, peak) -> list[dict]:
         note = (f"{_si(w['flops'], 'FLOP')}, {_si(w['bytes'], 'B')} per step counted (XLA's cost analysis: "
                 f"{_si(r.get('xla_flops', 0), 'FLOP')}, without the matmuls it hands to cuBLAS on a GPU); ")
         note += f"MFU {100 * mfu:.1f}%" if mfu is not None else "MFU n/a"
+        if r.get("compile_s") is not None:
+            note += f"; the step traced and compiled in {_seconds(r['compile_s'])}"
         if r.get("gemm") and step:
             # The measured floor: the step's Linear matmuls alone, at the rate this card reaches on
             # their shapes (attention, norms, the update and everything else come on top of it).

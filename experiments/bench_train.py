@@ -95,8 +95,11 @@ def make_step(cfg, mode: str, parts: bool = False):
 
 
 def time_step(step, state, args, steps: int):
-    """(seconds per step, XLA's FLOPs of the step, last loss): compiled once, a warm-up, then the mean of `steps`."""
+    """(seconds per step, XLA's FLOPs of the step, last loss, seconds to trace and compile it):
+    compiled once, a warm-up, then the mean of `steps`."""
+    t0 = time.perf_counter()
     compiled = step.lower(state, *args).compile()  # called directly below: one compile, not two
+    compile_s = time.perf_counter() - t0
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float(cost.get("flops", 0.0)) if cost else 0.0
@@ -106,7 +109,7 @@ def time_step(step, state, args, steps: int):
     for _ in range(steps):
         state, loss = compiled(state, *args)
     jax.block_until_ready(loss)
-    return (time.perf_counter() - t0) / steps, flops, float(loss)
+    return (time.perf_counter() - t0) / steps, flops, float(loss), compile_s
 
 
 def time_parts(parts: dict, state, args, steps: int) -> dict:
@@ -334,14 +337,14 @@ def main(argv=None) -> int:
         images, prompt, tokens, nrmse = inputs(cfg, args.groups, args.k)
         for mode in args.modes.split(","):
             step, state, model = make_step(cfg, mode)
-            dt, flops, loss = time_step(step, state, (images, prompt, tokens, nrmse), args.steps)
+            dt, flops, loss, compile_s = time_step(step, state, (images, prompt, tokens, nrmse), args.steps)
             comparisons = args.groups * args.k * (args.k - 1) // 2 if mode == "grouped" else args.groups * args.k // 2
             params = count_params(model)
             counted = counted_flops(cfg, prompt, args.groups, args.k, mode, params,
                                     count_params(model, trainable_filter(cfg.lora)))
             row = {"preset": preset, "mode": mode, "params": params, "step_s": dt,
                    "comparisons_per_s": comparisons / dt, "step_tflops": counted / 1e12, "xla_tflops": flops / 1e12,
-                   "mfu": counted / dt / (args.peak_tflops * 1e12), "loss": loss}
+                   "mfu": counted / dt / (args.peak_tflops * 1e12), "loss": loss, "compile_s": compile_s}
             rows.append(row)
             print(json.dumps(row), file=sys.stderr)
             with open(args.out, "w") as f:  # after every row: a later out-of-memory keeps what ran

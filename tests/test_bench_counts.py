@@ -222,4 +222,5 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch):
     assert grouped["config"]["dtype"] == "bfloat16" and grouped["config"]["param_dtype"] == "bfloat16"
     assert "error" in grouped["attention_alone"]["cudnn"]  # tried; the CPU has no cuDNN
     assert jnp.isfinite(grouped["loss"]) and grouped["step_s"] > 0 and grouped["comparisons"] == 2 * 28
+    assert grouped["compile_s"] > 0
     assert grouped["gemm"] and grouped["gemm_merged"] and grouped["trainable"] < grouped["params"]
