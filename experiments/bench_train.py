@@ -1,7 +1,7 @@
 """Verifier training throughput: grouped (prefix-shared) vs per-pair formulation, comparisons/s and MFU.
 
     python experiments/bench_train.py [--presets tiny,small] [--groups 8] [--k 8] [--steps 5]
-        [--dtype bfloat16] [--peak-tflops 989] [--out bench_train.json]
+        [--dtype bfloat16] [--peak-tflops 989] [--out bench_train.json] [--compile-only]
 
 For each preset, on one device, with synthetic inputs of the real shapes:
 - grouped: a batch of G groups of K candidates; the prefix (image + instruction) runs once per
@@ -12,7 +12,8 @@ Each is one jitted training step (Adam, grads over the trainable set). FLOPs are
 model's shapes (`bench_suite.verifier_work`), and MFU = counted FLOPs / step time / peak (default:
 H100 SXM bf16 dense, 989 TFLOP/s). XLA's cost analysis is recorded beside it ("xla_tflops") but is
 not used: on a GPU it leaves out the matmuls it hands to cuBLAS (an H100 run of `1b` reported 5.1
-TFLOP for a step of 66 counted).
+TFLOP for a step of 66 counted). `--compile-only` runs nothing: each step is lowered and compiled
+on shapes alone, for the seconds a first step waits and XLA's memory estimate on this backend.
 """
 
 from __future__ import annotations
@@ -64,11 +65,17 @@ def loss_fn(mode: str):
     return loss
 
 
-def make_step(cfg, mode: str, parts: bool = False):
+def make_step(cfg, mode: str, parts: bool = False, abstract: bool = False):
     """(jitted train step `(state, *batch) -> (state, loss)`, state, model); with `parts`, also
-    {"forward": loss only, "grad": loss and gradients without the update}, for attributing the step."""
-    model = build_verifier(cfg, 0)
-    opt = nnx.Optimizer(model, optax.adam(2e-5), wrt=trainable_filter(cfg.lora))
+    {"forward": loss only, "grad": loss and gradients without the update}, for attributing the step.
+    With `abstract`, state and model hold shapes and dtypes only (nothing allocated): enough to
+    lower and compile the step, as `compile_step` does."""
+
+    def build():
+        model = build_verifier(cfg, 0)
+        return model, nnx.Optimizer(model, optax.adam(2e-5), wrt=trainable_filter(cfg.lora))
+
+    model, opt = nnx.eval_shape(build) if abstract else build()
     graphdef, state = nnx.split((model, opt))
     trainable = trainable_filter(cfg.lora)
     loss = loss_fn(mode)
@@ -110,6 +117,23 @@ def time_step(step, state, args, steps: int):
         state, loss = compiled(state, *args)
     jax.block_until_ready(loss)
     return (time.perf_counter() - t0) / steps, flops, float(loss), compile_s
+
+
+def compile_step(step, state, args) -> dict:
+    """Seconds to trace + lower and to compile the step, and XLA's memory estimate of the compiled
+    program (bytes of arguments, outputs, temporaries; donated arguments alias outputs): what a
+    first step waits for and whether it fits, without running (or allocating) anything."""
+    t0 = time.perf_counter()
+    lowered = step.lower(state, *args)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    out = {"lower_s": t1 - t0, "compile_s": time.perf_counter() - t1}
+    ma = compiled.memory_analysis()
+    if ma is not None:
+        out.update(argument_bytes=int(ma.argument_size_in_bytes), output_bytes=int(ma.output_size_in_bytes),
+                   temp_bytes=int(ma.temp_size_in_bytes), alias_bytes=int(ma.alias_size_in_bytes))
+        out["peak_bytes"] = out["argument_bytes"] + out["output_bytes"] - out["alias_bytes"] + out["temp_bytes"]
+    return out
 
 
 def time_parts(parts: dict, state, args, steps: int) -> dict:
@@ -314,6 +338,17 @@ def counted_flops(cfg, prompt, groups: int, k: int, mode: str, params: int, trai
                          formulation="shared" if mode == "grouped" else "per-pair")["flops"]
 
 
+def _timed_row(args, cfg, preset: str, mode: str, batch) -> dict:
+    step, state, model = make_step(cfg, mode)
+    dt, flops, loss, compile_s = time_step(step, state, batch, args.steps)
+    comparisons = args.groups * args.k * (args.k - 1) // 2 if mode == "grouped" else args.groups * args.k // 2
+    params = count_params(model)
+    counted = counted_flops(cfg, batch[1], args.groups, args.k, mode, params, count_params(model, trainable_filter(cfg.lora)))
+    return {"preset": preset, "mode": mode, "params": params, "step_s": dt,
+            "comparisons_per_s": comparisons / dt, "step_tflops": counted / 1e12, "xla_tflops": flops / 1e12,
+            "mfu": counted / dt / (args.peak_tflops * 1e12), "loss": loss, "compile_s": compile_s}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--presets", default="tiny,small")
@@ -325,6 +360,9 @@ def main(argv=None) -> int:
     p.add_argument("--modes", default="grouped,per-pair")
     p.add_argument("--peak-tflops", type=float, default=989.0, help="device peak for MFU (H100 SXM bf16 dense)")
     p.add_argument("--out", default="bench_train.json")
+    p.add_argument("--compile-only", action="store_true",
+                   help="lower and compile each step on abstract inputs and report its trace and compile seconds and "
+                        "XLA's memory estimate, running and allocating nothing (a 7B step on a laptop)")
     args = p.parse_args(argv)
     rows = []
     for preset in args.presets.split(","):
@@ -336,20 +374,24 @@ def main(argv=None) -> int:
         cfg = verifier_preset(preset, **overrides)
         images, prompt, tokens, nrmse = inputs(cfg, args.groups, args.k)
         for mode in args.modes.split(","):
-            step, state, model = make_step(cfg, mode)
-            dt, flops, loss, compile_s = time_step(step, state, (images, prompt, tokens, nrmse), args.steps)
-            comparisons = args.groups * args.k * (args.k - 1) // 2 if mode == "grouped" else args.groups * args.k // 2
-            params = count_params(model)
-            counted = counted_flops(cfg, prompt, args.groups, args.k, mode, params,
-                                    count_params(model, trainable_filter(cfg.lora)))
-            row = {"preset": preset, "mode": mode, "params": params, "step_s": dt,
-                   "comparisons_per_s": comparisons / dt, "step_tflops": counted / 1e12, "xla_tflops": flops / 1e12,
-                   "mfu": counted / dt / (args.peak_tflops * 1e12), "loss": loss, "compile_s": compile_s}
+            if args.compile_only:
+                step, state, model = make_step(cfg, mode, abstract=True)
+                row = {"preset": preset, "mode": mode, "params": count_params(model),
+                       **compile_step(step, state, (images, prompt, tokens, nrmse))}
+            else:
+                row = _timed_row(args, cfg, preset, mode, (images, prompt, tokens, nrmse))
             rows.append(row)
             print(json.dumps(row), file=sys.stderr)
             with open(args.out, "w") as f:  # after every row: a later out-of-memory keeps what ran
                 json.dump({"args": vars(args), "devices": [str(d) for d in jax.devices()], "rows": rows}, f, indent=2)
-            del step, state, model
+    if args.compile_only:
+        print("| preset | mode | params | trace + lower (s) | compile (s) | XLA's peak memory estimate (GB) |")
+        print("| --- | --- | --- | --- | --- | --- |")
+        for r in rows:
+            peak = f"{r['peak_bytes'] / 1e9:.1f}" if "peak_bytes" in r else "n/a"
+            print(f"| {r['preset']} | {r['mode']} | {r['params'] / 1e6:.1f}M | {r['lower_s']:.1f} | {r['compile_s']:.1f} | {peak} |")
+        print(f"devices: {jax.devices()}; groups {args.groups}, K {args.k}, dtype {args.dtype}")
+        return 0
     print("| preset | mode | params | step (ms) | comparisons/s | TFLOP/step | MFU |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:

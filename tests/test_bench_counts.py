@@ -75,6 +75,29 @@ def test_counted_flops_match_xla(train):
     jax.clear_caches()
 
 
+def test_compile_only_allocates_nothing_and_sizes_the_arguments(tmp_path):
+    """`bench_train --compile-only`: the abstract step's argument bytes are the state's and the
+    batch's, summed here from their shapes (an allocated state would give the same); the
+    program's estimate holds at least its inputs."""
+    import json
+
+    import numpy as np
+
+    cfg = verifier_preset("tiny", dtype="bfloat16")
+    step, state, model = bench_train.make_step(cfg, "grouped", abstract=True)
+    assert all(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree.leaves(state))
+    out = tmp_path / "c.json"
+    assert bench_train.main(["--presets", "tiny", "--modes", "grouped", "--groups", str(G), "--k", str(K),
+                             "--compile-only", "--out", str(out)]) == 0
+    (row,) = json.loads(out.read_text())["rows"]
+    batch = bench_train.inputs(cfg, G, K)
+    nbytes = lambda tree: sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree))  # noqa: E731
+    assert row["argument_bytes"] == nbytes(state) + nbytes(batch)
+    assert row["params"] == count_params(model) and row["compile_s"] > 0 and row["lower_s"] > 0
+    assert row["peak_bytes"] >= row["argument_bytes"] and row["alias_bytes"] > 0  # the state is donated
+    jax.clear_caches()
+
+
 def test_attention_alone_checks_each_implementation_against_einsum(monkeypatch):
     """`time_attention` (the suite's attention-alone figure and cuDNN pre-flight) times every
     implementation at the step's attention calls, passes the ones that match einsum's gradients,
