@@ -362,7 +362,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="bench_train.json")
     p.add_argument("--compile-only", action="store_true",
                    help="lower and compile each step on abstract inputs and report its trace and compile seconds and "
-                        "XLA's memory estimate, running and allocating nothing (a 7B step on a laptop)")
+                        "XLA's memory estimate, running and allocating nothing (the 7B step compiles on a 24 GB CPU machine)")
     args = p.parse_args(argv)
     rows = []
     for preset in args.presets.split(","):
