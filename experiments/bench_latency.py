@@ -295,6 +295,66 @@ def judge(c: dict, rounding: float | None) -> None:
         c["passed"] = bool(err <= 0.25 * scale)
 
 
+PACK_TOLERANCE = {"float32": 1e-5, "bfloat16": 2e-2}  # a pack's output vs pack 1's, relative max
+
+
+def time_packing(v_cfg, prefix: int, suffix: int, candidates, impl: str, repeats: int) -> dict:
+    """Forward time of one decoder layer's shared-block attention at the scoring shapes (one
+    group of C candidates, `suffix` tokens each, over a `prefix`-token cache; the model's heads;
+    random inputs in its compute dtype) for every pack `decoder._shared_packed` can take (the
+    divisors of C), with `decoder.pack_size`'s pick beside them: the measurement its roofline
+    model is a guess at. Each pack's output is held to pack 1's (the unpacked layout, itself
+    checked against einsum through the whole model above) within `PACK_TOLERANCE`; a pack the
+    implementation refuses is recorded with its error."""
+    from rmjax.models import decoder
+
+    d, dtype = v_cfg.decoder, DTYPES[v_cfg.dtype]
+    kv, r, hd = d.num_kv_heads, d.num_heads // d.num_kv_heads, d.hd
+    pad_to = 8 if impl == "cudnn" else 1
+    mask = jnp.tril(jnp.ones((suffix, suffix), bool))[None, None]
+    out = {}
+    for c in candidates:
+        keys = jax.random.split(jax.random.key(c), 5)
+        q = jax.random.normal(keys[0], (1, c, suffix, kv, r, hd), dtype)
+        k, v = (jax.random.normal(x, (1, c, suffix, kv, hd), dtype) for x in keys[1:3])
+        sk, sv = (jax.random.normal(x, (1, prefix, kv, hd), dtype) for x in keys[3:5])
+        smask = jnp.ones((1, prefix), bool)
+        packs, ref = {}, None
+        for p in (p for p in range(1, c + 1) if c % p == 0):
+            fn = jax.jit(functools.partial(decoder._shared_packed, impl=impl, pad_to=pad_to, pack=p))
+            try:
+                row = measure(lambda: jax.block_until_ready(fn(q, k, v, mask, (sk, sv, smask))), repeats)
+                y = np.asarray(fn(q, k, v, mask, (sk, sv, smask)), np.float32)
+            except Exception as e:  # noqa: BLE001 -- a refused or out-of-memory pack is a result
+                packs[p] = {"error": oom_message(e) if is_oom(e) else f"{type(e).__name__}: {str(e)[:300]}"}
+                continue
+            ref = y if ref is None and p == 1 else ref
+            row = {"ms_per_layer": row["median_ms"], "ms_all_layers": row["median_ms"] * d.num_layers}
+            if ref is not None:
+                rel = float(np.abs(y - ref).max() / max(float(np.abs(ref).max()), 1e-30))
+                row.update(rel_diff_vs_pack1=rel, passed=rel <= PACK_TOLERANCE[v_cfg.dtype])
+            packs[p] = row
+        out[str(c)] = {"picked": decoder.pack_size(c, suffix, prefix, kv, kv * r, hd, jnp.dtype(dtype).itemsize),
+                       "shape": {"candidates": c, "suffix": suffix, "prefix": prefix, "heads": kv * r,
+                                 "kv_heads": kv, "head_dim": hd, "impl": impl}, "packs": packs}
+    return out
+
+
+def packing_lines(packing: dict) -> list[str]:
+    lines = []
+    for c, res in packing.items():
+        cells = []
+        for p, row in res["packs"].items():
+            if "error" in row:
+                cells.append(f"{p}: refused")
+                continue
+            mark = "" if row.get("passed", True) else " **FAIL**"
+            cells.append(f"{p}{'*' if int(p) == res['picked'] else ''}: {row['ms_all_layers']:.2f} ms{mark}")
+        lines.append(f"shared-block attention alone, {c} candidates, all layers, by pack (* = pack_size's pick): "
+                     + ", ".join(cells))
+    return lines
+
+
 # ---------------------------------------------------------------------------------------------
 # Report
 
@@ -362,6 +422,7 @@ def markdown(result: dict) -> str:
         a = result["check"]["attention_vs_einsum"]
         lines.append(f"attention check ({a['compared']}): max |diff| {a['max_abs_diff']:.2e}, argmax agrees "
                      f"{a['argmax_agrees']}; {a['criterion']}: " + ("PASS" if a["passed"] else "**FAIL**"))
+    lines += packing_lines(result.get("attention_packing", {}))
     for c in result["check"]["runs"]:
         if "error" in c:
             lines.append(f"scoring check {c['dtype']}: not run ({c['error']}) **FAIL**")
@@ -548,12 +609,26 @@ def main(argv=None) -> int:
 
         sweep("robomonkey", [1], robomonkey_row, rows, save)
 
+    if attention != "einsum" and "verifier" in parts:
+        # The packing the fused path's scoring uses, picked by a model; timed here against every
+        # other, so the next change to `pack_size` is a measured one.
+        v = result["verifier"]
+        result["attention_packing"] = time_packing(v_cfg, v["prefix_tokens"], 7 + v["suffix_text_tokens"],
+                                                   sorted({args.num_candidates, max(batches)}), attention,
+                                                   args.repeats)
+        result["check"]["packing_passed"] = all(row.get("passed", True) for res in result["attention_packing"].values()
+                                                for row in res["packs"].values())
+        result["check"]["passed"] = result["check"]["passed"] and result["check"]["packing_passed"]
+
     machine["load_avg_end"] = os.getloadavg()
     save()
     print(markdown(result))
     print(f"wrote {out}", file=sys.stderr)
     if not result["check"]["passed"]:  # an fp32 check skipped for memory counts as not passed
-        print("bench_latency: prefix-shared scores disagree with full-sequence scoring (see 'check')", file=sys.stderr)
+        what = ("a packed attention layout disagrees with the unpacked one (see 'attention_packing')"
+                if result["check"].get("packing_passed") is False else
+                "prefix-shared scores disagree with full-sequence scoring or the einsum attention (see 'check')")
+        print(f"bench_latency: {what}", file=sys.stderr)
         return 1
     return 0
 

@@ -650,6 +650,7 @@ def _row(path, metric, measured, measured_s, floor, unit_fmt, target, peer=None,
 
 
 def rows_score(jobs_out, peak) -> list[dict]:
+    from experiments.bench_latency import packing_lines
     from rmjax.models.verifier import verifier_preset
 
     res = jobs_out["score"].get("result")
@@ -670,11 +671,13 @@ def rows_score(jobs_out, peak) -> list[dict]:
         ps = pr["median_ms"] / 1e3 if pr and "error" not in pr else None
         fmt = _seconds if b == 16 else (lambda s, b=b: f"{b / s:,.0f}/s")  # noqa: E731
         attn = "" if v.get("attention", "einsum") == "einsum" else f", {v['attention']} attention"
+        note = (f"{_si(w['flops'], 'FLOP')}, {_si(w['bytes'], 'B')} counted; check "
+                f"{'passed' if res.get('check', {}).get('passed') else 'FAILED'}")
+        if str(b) in res.get("attention_packing", {}):
+            note += "; " + packing_lines({str(b): res["attention_packing"][str(b)]})[0]
         out.append(_row("score", f"{metric} ({v['preset']}, {v['dtype']}{attn}, prefix {prefix} + suffix {suffix} tokens)",
                         (fmt(ms) if ms else (r or {}).get("error", "missing")), ms, fl, fmt, target,
-                        peer=(fmt(ps) if ps else (pr or {}).get("error", "missing")), peer_s=ps,
-                        note=f"{_si(w['flops'], 'FLOP')}, {_si(w['bytes'], 'B')} counted; check "
-                             f"{'passed' if res.get('check', {}).get('passed') else 'FAILED'}"))
+                        peer=(fmt(ps) if ps else (pr or {}).get("error", "missing")), peer_s=ps, note=note))
     return out
 
 

@@ -171,6 +171,27 @@ def test_scoring_attention_check_catches_a_wrong_fused_attention(monkeypatch):
     jax.clear_caches()
 
 
+def test_packing_timings_check_each_pack_against_the_unpacked_layout(monkeypatch):
+    """bench_latency's attention-packing figure times every pack dividing the candidate count,
+    records `pack_size`'s pick, passes the real packs and fails one with a planted bug (rows
+    packed two by two reading their queries scaled)."""
+    from experiments import bench_latency
+    from rmjax.models import decoder
+
+    cfg = verifier_preset("tiny", attention="xla")
+    out = bench_latency.time_packing(cfg, T, S, [K], "xla", repeats=1)[str(K)]
+    d = cfg.decoder
+    assert out["picked"] == decoder.pack_size(K, S, T, d.num_kv_heads, d.num_heads, d.hd, 4)
+    assert sorted(out["packs"]) == [1, 2, 4]
+    assert all(row["passed"] and row["ms_per_layer"] > 0 for row in out["packs"].values()), out
+    right = decoder._shared_packed
+    monkeypatch.setattr(decoder, "_shared_packed",
+                        lambda q, *a, pack=1, **kw: right(q * (1.5 if pack == 2 else 1.0), *a, pack=pack, **kw))
+    out = bench_latency.time_packing(cfg, T, S, [K], "xla", repeats=1)[str(K)]
+    assert [out["packs"][p]["passed"] for p in (1, 2, 4)] == [True, False, True]
+    assert "2: " in bench_latency.packing_lines({str(K): out})[0] and "FAIL" in bench_latency.packing_lines({str(K): out})[0]
+
+
 def test_suite_packs_what_ran_before_a_cut_off(tmp_path):
     """A device call can be cut off mid-benchmark: the suite's packed folder must already hold the log
     so far, and a benchmark past its time is killed and recorded, not waited for."""

@@ -166,6 +166,71 @@ def test_fused_attention_masks_and_cudnn_padding_change_nothing():
         _fused_attention(q, k, v, causal & own_valid[:, :, None, :], (sk, sv, smask), "xla")
 
 
+def _shared_inputs(g=2, c=4, length=5, kv=2, r=2, hd=8, t=7, seed=0):
+    rng = np.random.default_rng(seed)
+    q = jnp.asarray(rng.normal(size=(g, c, length, kv, r, hd)), jnp.float32)
+    k, v = (jnp.asarray(rng.normal(size=(g, c, length, kv, hd)), jnp.float32) for _ in range(2))
+    sk, sv = (jnp.asarray(rng.normal(size=(g, t, kv, hd)), jnp.float32) for _ in range(2))
+    smask = jnp.arange(t)[None] < jnp.asarray([[t], [t - 3]])[:g]  # valid-first, a different length per group
+    causal = jnp.tril(jnp.ones((length, length), bool))[None, None]
+    return q, k, v, causal, (sk, sv, smask), jnp.asarray(rng.normal(size=q.shape), jnp.float32)
+
+
+def test_packed_shared_attention_equals_einsum_at_every_pack():
+    """Packing p of a group's C rows into one query sequence over [their own keys | the prefix]
+    with a block-diagonal causal bias (`_shared_packed`) gives the einsum attention's outputs and
+    gradients for every p dividing C (1: each row its own copy of the prefix; C: nothing copied),
+    with the prefix's padding differing by group and with the cuDNN path's padding to 8."""
+    from rmjax.models.decoder import _shared_packed, attention
+
+    q, k, v, causal, (sk, sv, smask), weight = _shared_inputs()
+
+    def loss(fn):
+        return jax.jit(jax.value_and_grad(lambda q, k, v, sk, sv: jnp.sum(fn(q, k, v, causal, (sk, sv, smask)) * weight),
+                                          argnums=(0, 1, 2, 3, 4)))
+
+    want = loss(attention)(q, k, v, sk, sv)
+    for pack in (1, 2, 4):
+        for pad_to in (1, 8):
+            got = loss(lambda *a: _shared_packed(*a, "xla", pad_to, pack))(q, k, v, sk, sv)
+            assert abs(float(got[0]) - float(want[0])) <= 1e-5 * abs(float(want[0])), (pack, pad_to)
+            for a, b in zip(got[1], want[1]):
+                assert _rel(a, b) <= 1e-5, (pack, pad_to)
+
+
+def test_fused_attention_packs_rows_for_scoring_and_not_under_a_gradient(monkeypatch):
+    """Where no gradient is taken (scoring) the fused attention packs as many rows as `pack_size`
+    picks, so no key tensor holds a copy of the prefix per row; under a gradient it runs unpacked
+    (pack 1), forward and backward, and the gradient is still einsum's. `pack_size` by hand, in
+    bytes per group (C/p (pL + T) (4 kv hd 2 + pL H (2 + 4 hd / 300))): at the llava-7b scoring
+    shape, 16 candidates, L 33, T 636, 32 heads of 128: p = 16 costs 1,164 x 95,396 = 111 M
+    against 16 x 669 x 36,682 = 393 M for p = 1; with a long suffix over a short prefix (C 4, L 64,
+    T 8) packing loses: p = 1 costs 4 x 72 x 40,359 = 11.6 M, p = 4 264 x 63,133 = 16.7 M."""
+    from rmjax.models import decoder
+
+    assert decoder.pack_size(16, 33, 636, 32, 32, 128) == 16
+    assert decoder.pack_size(4, 64, 8, 32, 32, 128) == 1
+    q, k, v, causal, shared, weight = _shared_inputs(c=8, length=3, t=40)
+    g, c, length, kv, _, hd = q.shape
+    t = shared[0].shape[1]
+    pick = decoder.pack_size(c, length, t, kv, q.shape[3] * q.shape[4], hd, 4)
+    assert pick > 1
+    packs, real = [], decoder._shared_packed
+    monkeypatch.setattr(decoder, "_shared_packed", lambda *a: packs.append(a[-1] if len(a) == 8 else 1) or real(*a))
+    forward = jax.make_jaxpr(lambda *a: decoder.attention(*a, impl="xla"))(q, k, v, causal, shared)
+    assert packs == [pick]
+    shapes = {tuple(x.aval.shape) for e in forward.jaxpr.eqns for x in e.outvars}
+    assert (g * c, length + t, kv, hd) not in shapes and (g, c, t, kv, hd) not in shapes
+    assert _rel(decoder.attention(q, k, v, causal, shared, "xla"), decoder.attention(q, k, v, causal, shared)) <= 1e-5
+
+    packs.clear()
+    grad = lambda impl: jax.grad(lambda q, sk: jnp.sum(decoder.attention(  # noqa: E731
+        q, k, v, causal, (sk, *shared[1:]), impl) * weight), argnums=(0, 1))(q, shared[0])
+    got, want = grad("xla"), grad("einsum")
+    assert packs == [1]
+    assert all(_rel(a, b) <= 1e-5 for a, b in zip(got, want))
+
+
 def _softmax_attention(q, k, v, mask, shared):
     """Reference for `decoder.attention`: one softmax over the concatenated [shared | own] scores,
     differentiated by autodiff."""

@@ -12,7 +12,8 @@ rows of its group. That one shape serves all three uses:
 
 - prefill of a shared prefix: `C = 1`, no shared block; the keys/values are kept as the cache;
 - the K candidates of a group: `C = K` suffixes, the group's prefix cache as the shared block, so
-  the prefix is never copied K times (the shared einsum broadcasts over C);
+  the einsum attention never copies the prefix K times (its shared einsum broadcasts over C),
+  the fused one copies it K / p times, p rows packed a query sequence (`_shared_packed`);
 - a plain batch of full sequences: `C = 1`, no shared block.
 
 Softmax, norms and rotary phases are computed in fp32 whatever the compute dtype.
@@ -21,6 +22,7 @@ Softmax, norms and rotary phases are computed in fp32 whatever the compute dtype
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -211,25 +213,26 @@ _BIAS_MASKED = -(2.0 ** 41)  # what JAX's own mask-to-bias uses for bf16 (cuDNN 
 
 def _fused_attention(q, k, v, mask, shared, impl: str, pad_to: int | None = None):
     """`attention` through `jax.nn.dot_product_attention` ("xla", or "cudnn": flash attention),
-    with the masks in the forms cuDNN takes natively. Rows become its batch and heads its
-    [B, L, H, hd] layout (head h = kv * R + r reads key/value head kv, as its GQA does).
+    with the masks in the forms cuDNN takes natively, heads in its [B, L, H, hd] layout (head
+    h = kv * R + r reads key/value head kv, as its GQA does).
 
     Key masks must be valid-first (each row's real keys, then its padding; `Verifier` lays its
     prefixes out so): they are read as one length per row.
-    - No shared block (prefill, full sequences): `mask` is causal & key-valid; it goes in as
-      cuDNN's causal + padding masks (`is_causal`, `key_value_seq_lengths`), no bias at all.
-    - A shared block (the K candidates over their group's prefix): keys are each row's own, then
-      its group's prefix, so the padding length (L + the prefix's real keys) masks the prefix's
-      padding; `mask` (causality among a row's own keys, the same for every row: leading dims 1)
-      is an additive bias [1, H, L, L + T] shared by the batch, the bias shape cuDNN's backward
-      supports. cuDNN with a bias in training takes only even lengths (an H100 refused 491), so
-      for "cudnn" both lengths are padded to a multiple of `pad_to` (default 8): padded keys lie
+    - No shared block (prefill, full sequences): rows are the batch; `mask` is causal & key-valid
+      and goes in as cuDNN's causal + padding masks (`is_causal`, `key_value_seq_lengths`), no bias.
+    - A shared block (the K candidates over their group's prefix): `mask` (causality among a
+      row's own keys, the same for every row: leading dims 1) goes in as an additive bias shared
+      by the batch, the prefix's padding as one padding length per batch entry, with rows packed
+      into query sequences (`_shared_packed`): as many rows a sequence as `pack_size` finds
+      fastest where no gradient is taken (scoring), one under differentiation (training); see
+      `_shared_block`. cuDNN with a bias in training takes only even lengths (an H100 refused 491), so for "cudnn"
+      query and key lengths are padded to a multiple of `pad_to` (default 8): padded keys lie
       beyond the padding length, padded queries read every key and their outputs are dropped."""
     g, c, length, kv, r, hd = q.shape
-    rows = g * c
-    qf = q.reshape(rows, length, kv * r, hd)
-    kf, vf = k.reshape(rows, length, kv, hd), v.reshape(rows, length, kv, hd)
     if shared is None:
+        rows = g * c
+        qf = q.reshape(rows, length, kv * r, hd)
+        kf, vf = k.reshape(rows, length, kv, hd), v.reshape(rows, length, kv, hd)
         lengths = jnp.broadcast_to(mask[:, :, -1, :].sum(-1), (g, c)).reshape(rows).astype(jnp.int32)
         out = jax.nn.dot_product_attention(qf, kf.astype(qf.dtype), vf.astype(qf.dtype), is_causal=True,
                                            key_value_seq_lengths=lengths, implementation=impl)
@@ -237,24 +240,95 @@ def _fused_attention(q, k, v, mask, shared, impl: str, pad_to: int | None = None
     if mask.shape[:2] != (1, 1):
         raise ValueError(f"fused attention over a shared block: the rows' own mask must be one for all rows "
                          f"(shape [1, 1, L, L]), got {mask.shape}")
-    sk, sv, smask = shared
-    t = sk.shape[1]
-    behind = lambda x, own: jnp.concatenate(  # noqa: E731  [rows, L + T, KV, hd]: own keys, then the prefix
-        [own, jnp.broadcast_to(x[:, None], (g, c, t, kv, hd)).reshape(rows, t, kv, hd)], axis=1)
-    kf, vf = behind(sk, kf), behind(sv, vf)
-    lengths = jnp.broadcast_to(length + smask.sum(-1)[:, None], (g, c)).reshape(rows).astype(jnp.int32)
-    allowed = jnp.concatenate([jnp.broadcast_to(mask[0, 0], (length, length)), jnp.ones((length, t), bool)], axis=1)
     pad_to = (8 if impl == "cudnn" else 1) if pad_to is None else pad_to
-    extra_q, extra_k = -length % pad_to, -(length + t) % pad_to
+    return _shared_block(q, k, v, mask, shared, impl, pad_to)
+
+
+def _biased_attention(qf, kf, vf, allowed, lengths, impl: str, pad_to: int):
+    """`jax.nn.dot_product_attention` of qf [B, Q, H, hd] over kf, vf [B, S, KV, hd] where
+    `allowed` [Q, S] (the same for every batch row) and key s < lengths [B] hold, with Q and S
+    padded to multiples of `pad_to`. Returns [B, Q, H, hd]."""
+    n_q = qf.shape[1]
+    extra_q, extra_k = -n_q % pad_to, -kf.shape[1] % pad_to
     if extra_q or extra_k:
         seq = lambda x, n: jnp.pad(x, ((0, 0), (0, n), (0, 0), (0, 0)))  # noqa: E731  (pad axis 1)
         qf, kf, vf = seq(qf, extra_q), seq(kf, extra_k), seq(vf, extra_k)
         allowed = jnp.pad(allowed, ((0, extra_q), (0, extra_k)), constant_values=True)  # beyond `lengths`
     bias = jnp.where(allowed, 0.0, _BIAS_MASKED).astype(qf.dtype)
-    bias = jnp.broadcast_to(bias, (1, kv * r, *allowed.shape))
+    bias = jnp.broadcast_to(bias, (1, qf.shape[2], *allowed.shape))  # per head: what cuDNN's backward takes
     out = jax.nn.dot_product_attention(qf, kf.astype(qf.dtype), vf.astype(qf.dtype), bias=bias,
-                                       key_value_seq_lengths=lengths, implementation=impl)
-    return out[:, :length].reshape(g, c, length, kv, r, hd)
+                                       key_value_seq_lengths=lengths.astype(jnp.int32), implementation=impl)
+    return out[:, :n_q]
+
+
+def _shared_packed(q, k, v, mask, shared, impl: str, pad_to: int, pack: int = 1):
+    """Shared-block attention with `pack` rows of a group as one query sequence of pack * L over
+    keys [those rows' own pack * L | the group's prefix T], a block-diagonal causal bias
+    [1, H, pack * L, pack * L + T] keeping each row to its own keys (`pack` divides C).
+
+    pack = 1: each row is a batch entry with its own copy of the prefix ([G * C, L + T] keys).
+    pack = C: a group is one batch entry, nothing copied. Packing p rows copies the prefix p times
+    less, but computes (p L + T) / (L + T) times the scores (the off-diagonal blocks, masked) and
+    reads a bias p (p L + T) / (L + T) times larger; `pack_size` weighs the two."""
+    g, c, length, kv, r, hd = q.shape
+    n, lp = c // pack, pack * length  # sequences per group, queries per sequence
+    sk, sv, smask = shared
+    t = sk.shape[1]
+    keys = lambda x, own: jnp.concatenate(  # noqa: E731  [G * n, lp + T, KV, hd]: own keys, then the prefix
+        [own.reshape(g * n, lp, kv, hd), jnp.broadcast_to(x[:, None], (g, n, t, kv, hd)).reshape(g * n, t, kv, hd)],
+        axis=1)
+    own = jnp.eye(pack, dtype=bool)[:, None, :, None] & jnp.broadcast_to(mask[0, 0], (length, length))[None, :, None, :]
+    allowed = jnp.concatenate([own.reshape(lp, lp), jnp.ones((lp, t), bool)], axis=1)
+    lengths = jnp.repeat(lp + smask.sum(-1), n)  # [G * n], group-major as the reshapes
+    out = _biased_attention(q.reshape(g * n, lp, kv * r, hd), keys(sk, k), keys(sv, v), allowed, lengths,
+                            impl, pad_to)
+    return out.reshape(g, c, length, kv, r, hd)
+
+
+# H100 bf16 dense FLOPs per byte of HBM traffic (989 TFLOP/s over 3.35 TB/s): what a memory pass
+# costs in matmul work, for weighing copied keys and bias reads against masked scores.
+_FLOPS_PER_BYTE = 300.0
+
+
+def pack_size(c: int, length: int, t: int, kv: int, heads: int, hd: int, itemsize: int = 2) -> int:
+    """The divisor p of C that `_shared_packed` runs fastest with, by a roofline model in bytes
+    per group: (C / p) sequences of (p L + T) keys, each key costing its K and V written and read
+    (4 kv hd itemsize), each of its p L H scores the bias read (itemsize) plus 4 hd FLOPs.
+
+    At the llava-7b scoring shape (L = 33, T = 636, 32 heads of 128) this picks 16 for 16
+    candidates (111 MB against 393 MB at p = 1) and 16 for 128; BENCHMARKS.md has the
+    measured times of every p ("Packed shared-block attention")."""
+    def cost(p):
+        return (c // p) * (p * length + t) * (4 * kv * hd * itemsize
+                                              + p * length * heads * (itemsize + 4 * hd / _FLOPS_PER_BYTE))
+    return min((p for p in range(1, c + 1) if c % p == 0), key=cost)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6))
+def _shared_block(q, k, v, mask, shared, impl: str, pad_to: int):
+    """`_shared_packed` at `pack_size` where no gradient is taken, at pack = 1 where one is; every
+    pack computes the same function. Scoring (forward only, many candidates over a long prefix:
+    C = 16, L = 33, T = 636 for llava-7b) is bound by copying the prefix C times, which packing
+    removes; in training the larger bias would be differentiated too (cuDNN's backward writes its
+    gradient), so training keeps pack = 1, its forward and backward unchanged by this dispatch."""
+    g, c, length, kv, r, hd = q.shape
+    p = pack_size(c, length, shared[0].shape[1], kv, kv * r, hd, jnp.dtype(q.dtype).itemsize)
+    return _shared_packed(q, k, v, mask, shared, impl, pad_to, p)
+
+
+def _shared_block_fwd(q, k, v, mask, shared, impl, pad_to):
+    sk, sv, smask = shared
+    out, pullback = jax.vjp(lambda *a: _shared_packed(*a[:3], mask, (*a[3:], smask), impl, pad_to),
+                            q, k, v, sk, sv)
+    return out, pullback  # a pytree of the unpacked layout's residuals
+
+
+def _shared_block_bwd(impl, pad_to, pullback, dout):
+    dq, dk, dv, dsk, dsv = pullback(dout)
+    return dq, dk, dv, None, (dsk, dsv, None)
+
+
+_shared_block.defvjp(_shared_block_fwd, _shared_block_bwd)
 
 
 class Attention(nnx.Module):
