@@ -2,7 +2,9 @@
 
     python tests/distributed_fit.py PROCESS_ID PORT PREFS RUN_DIR PHASE OUT_JSON
 
-PHASE `first` trains 4 steps (checkpoints after steps 2 and 4). PHASE `resume` first truncates
+PHASE `first` trains 4 steps (checkpoints after steps 2 and 4), then the same run again in a
+second folder, RUN_DIR-again, in the same processes (a sweep's second `fit`: its barriers, its
+checkpoint manager and its signal handlers must not trip over the first's). PHASE `resume` first truncates
 checkpoint 4's files, so the same command must resume from checkpoint 2, each process at its own
 loader position, and redo steps 3 and 4 on the same batches. PHASE `long` trains 40 steps at
 0.15 s a batch, long enough for a test to send a SIGTERM partway.
@@ -40,6 +42,12 @@ loader = LoaderConfig(prefs, groups_per_batch=4, image_size=(8, 8), vocab_size=t
 if phase == "resume" and pid == 0:
     truncate_files(os.path.join(run_dir, "checkpoints", "4", "state"))
 multihost_utils.sync_global_devices(f"{phase}: ready")
+keys = ("step", "loss", "pairwise_accuracy", "pairs", "grad_norm")
 last = fit(task, cfg, run_dir, resolved(cfg, loader=loader), lambda: iter(make_loader(loader)), progress=False)
+result = {k: last[k] for k in keys}
+if phase == "first":
+    again = fit(task, cfg, run_dir + "-again", resolved(cfg, loader=loader), lambda: iter(make_loader(loader)),
+                progress=False)
+    result["again"] = {k: again[k] for k in keys}
 with open(out, "w") as f:
-    json.dump({k: last[k] for k in ("step", "loss", "pairwise_accuracy", "pairs", "grad_norm")}, f)
+    json.dump(result, f)

@@ -183,7 +183,8 @@ def test_two_processes_skip_an_unreadable_checkpoint_together(tmp_path):
 
 def test_two_processes_resume_each_at_its_own_loader_position(prefs, tmp_path):
     """A two-process run resumed from an earlier checkpoint redoes the same steps on the same data:
-    each process's loader reads its own slice, so each must get back its own position."""
+    each process's loader reads its own slice, so each must get back its own position. The same
+    run trained a second time in the same processes (another folder) ends where the first did."""
     from processes import run_distributed
 
     script = os.path.join(os.path.dirname(__file__), "distributed_fit.py")
@@ -192,9 +193,11 @@ def test_two_processes_resume_each_at_its_own_loader_position(prefs, tmp_path):
         run_distributed(script, [[str(i), "{port}", prefs, run_dir, phase, str(tmp_path / f"{phase}{i}.json")]
                                  for i in range(2)], timeout=180)
     first, resumed = (json.load(open(tmp_path / f"{phase}0.json")) for phase in ("first", "resume"))
-    assert first["step"] == resumed["step"] == 4
+    assert first["step"] == resumed["step"] == first["again"]["step"] == 4
     for key in ("loss", "pairwise_accuracy", "pairs", "grad_norm"):
         np.testing.assert_allclose(resumed[key], first[key], rtol=1e-6, err_msg=key)
+        np.testing.assert_allclose(first["again"][key], first[key], rtol=1e-6, err_msg=f"second fit: {key}")
+    assert sorted(os.listdir(os.path.join(run_dir + "-again", "checkpoints"))) == ["2", "4"]
     assert len(os.listdir(os.path.join(run_dir, "unreadable_checkpoints"))) == 1
 
 
