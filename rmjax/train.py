@@ -368,6 +368,20 @@ def _to_device(batch: dict, shardings: dict) -> dict:
     return {k: jax.make_array_from_process_local_data(shardings[k], np.asarray(v)) for k, v in batch.items()}
 
 
+class BatchesRanOut(UserError):
+    """The training batches ended before `TrainConfig.steps` (a loader with a finite num_epochs)."""
+
+
+def _next_batch(batches, done: int, steps: int, run) -> dict:
+    try:
+        return next(batches)
+    except StopIteration:
+        saved = " (saved as a checkpoint there)" if done and jax.process_count() == 1 else ""
+        raise BatchesRanOut(f"the training batches ran out after step {done} of {steps}{saved} in {run.dir}: the "
+                            f"loader makes fewer batches than the run's steps (LoaderConfig num_epochs="
+                            f"None repeats the data; or lower TrainConfig steps)") from None
+
+
 def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
         make_batches: Callable[[], StatefulBatches], make_eval_batches: Callable[[], Iterator[dict]] | None = None,
         progress: bool = True, devices=None, init_from: str | None = None) -> dict:
@@ -404,7 +418,7 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
     primary = jax.process_index() == 0
     if primary:
         truncate_json_lines(run.metrics, start)
-    first = task.prepare(next(batches))
+    first = task.prepare(_next_batch(batches, start, cfg.steps, run))
     train_step, batch_sh = make_train_step(task, cfg, graphdef, shardings, mesh, first)
     eval_step = make_eval_step(task, cfg, graphdef, shardings, batch_sh) if make_eval_batches else None
 
@@ -424,7 +438,12 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
             # is what a checkpoint after step n must store) and prepare that batch on the host.
             loader_state = batches.get_state()
             if done < cfg.steps:
-                batch = task.prepare(next(batches))
+                try:
+                    batch = task.prepare(_next_batch(batches, done, cfg.steps, run))
+                except BatchesRanOut:
+                    if jax.process_count() == 1:  # what was trained stays; several processes cannot agree to save
+                        run.save(done, state, loader_state, {"step": done})
+                    raise
             metrics = jax.device_get(metrics)
             if not math.isfinite(float(metrics["loss"])):
                 kept = run.manager.latest_step()
