@@ -41,6 +41,7 @@ class LoaderConfig:
     seed: int = 0
     shuffle: bool = True
     num_epochs: int | None = 1  # None: repeat forever
+    # With a finite num_epochs, every process then reads len // processes records (see make_loader).
     drop_remainder: bool = True
     # Held-out evaluation: every process yields the same number of batches, ceil(ceil(N / P) / G),
     # the last ones padded with groups whose slots are all invalid (no pairs), so each group is
@@ -104,6 +105,13 @@ def make_loader(cfg: LoaderConfig) -> grain.DataLoader | Iterator[dict]:
     # Our own contiguous slice rather than grain's shard options: those cut every shard to the
     # shortest one's length, leaving records unread (2 of 250 over 4 processes).
     lo, hi = shards.slice_bounds(len(source), index, count)
+    if cfg.num_epochs is not None and cfg.drop_remainder:
+        # Finite passes with the partial batch dropped: slices that differ by a record can give
+        # processes batch counts that differ by one (62 and 63 records at 21 a batch: 2 and 3), and
+        # the process with more would wait forever in a collective its peers never join. Every
+        # process reads the smallest slice's length (at most one record each left unread, about
+        # what dropping the remainder leaves anyway).
+        hi = lo + len(source) // count
     if hi == lo:
         raise ConfigError(f"{cfg.prefs_dir!r} has {len(source)} groups, fewer than the {count} processes: "
                           f"process {index} would read none")

@@ -206,6 +206,23 @@ def test_loader_every_group_once_per_epoch_across_two_processes(debug_prefs):
     assert len(seen) == 250 and len(set(seen)) == 250
 
 
+def test_loader_finite_passes_give_every_process_the_same_batch_count(debug_prefs):
+    """250 groups over 4 processes are slices of 62, 63, 62, 63; at 21 a batch with the partial
+    batch dropped those would be 2 and 3 batches, and a process with one more batch than its peers
+    waits forever in that step's collective. Every process gets the same count, the records of
+    each still its own."""
+    for epochs, want in ((1, 2), (2, 5)):
+        counts, seen = [], []
+        for p in range(4):
+            cfg = LoaderConfig(debug_prefs, groups_per_batch=21, image_size=(8, 8), seed=2, num_epochs=epochs,
+                               process_index=p, process_count=4)
+            batches = list(make_loader(cfg))
+            counts.append(len(batches))
+            seen.append({(e, s) for b in batches for e, s in zip(b["episode"].tolist(), b["step"].tolist())})
+        assert counts == [want] * 4, (epochs, counts)
+        assert all(not (a & b) for i, a in enumerate(seen) for b in seen[i + 1:])
+
+
 def test_loader_resumes_at_the_exact_next_batch(debug_prefs):
     cfg = LoaderConfig(debug_prefs, groups_per_batch=4, image_size=(8, 8), seed=1, num_epochs=None,
                        process_index=0, process_count=1)
