@@ -152,6 +152,11 @@ def _score_shared(graphdef, state, images, prompt, tokens):
 
 
 @functools.partial(jax.jit, static_argnums=0)
+def _score_cached(graphdef, state, images, prompt, tokens):
+    return nnx.merge(graphdef, state).score_cached(images, prompt, tokens)
+
+
+@functools.partial(jax.jit, static_argnums=0)
 def _score_full(graphdef, state, images, prompt, tokens):
     return nnx.merge(graphdef, state).score_full(images, prompt, tokens)
 
@@ -295,7 +300,9 @@ def judge(c: dict, rounding: float | None) -> None:
         c["passed"] = bool(err <= 0.25 * scale)
 
 
-PACK_TOLERANCE = {"float32": 1e-5, "bfloat16": 2e-2}  # a pack's output vs pack 1's, relative max
+# Two layouts of the same function (a pack vs pack 1, the two-pass forward vs the joint one),
+# held to each other: the relative max difference of their outputs, by dtype.
+LAYOUT_TOLERANCE = {"float32": 1e-5, "bfloat16": 2e-2}
 
 
 def time_packing(v_cfg, prefix: int, suffix: int, candidates, impl: str, repeats: int) -> dict:
@@ -304,7 +311,7 @@ def time_packing(v_cfg, prefix: int, suffix: int, candidates, impl: str, repeats
     random inputs in its compute dtype) for every pack `decoder._shared_packed` can take (the
     divisors of C), with `decoder.pack_size`'s pick beside them: the measurement its roofline
     model is a guess at. Each pack's output is held to pack 1's (the unpacked layout, itself
-    checked against einsum through the whole model above) within `PACK_TOLERANCE`; a pack the
+    checked against einsum through the whole model above) within `LAYOUT_TOLERANCE`; a pack the
     implementation refuses is recorded with its error."""
     from rmjax.models import decoder
 
@@ -332,12 +339,29 @@ def time_packing(v_cfg, prefix: int, suffix: int, candidates, impl: str, repeats
             row = {"ms_per_layer": row["median_ms"], "ms_all_layers": row["median_ms"] * d.num_layers}
             if ref is not None:
                 rel = float(np.abs(y - ref).max() / max(float(np.abs(ref).max()), 1e-30))
-                row.update(rel_diff_vs_pack1=rel, passed=rel <= PACK_TOLERANCE[v_cfg.dtype])
+                row.update(rel_diff_vs_pack1=rel, passed=rel <= LAYOUT_TOLERANCE[v_cfg.dtype])
             packs[p] = row
         out[str(c)] = {"picked": decoder.pack_size(c, suffix, prefix, kv, kv * r, hd, jnp.dtype(dtype).itemsize),
                        "shape": {"candidates": c, "suffix": suffix, "prefix": prefix, "heads": kv * r,
                                  "kv_heads": kv, "head_dim": hd, "impl": impl}, "packs": packs}
     return out
+
+
+def two_pass_lines(result: dict, batch: int | None = None) -> list[str]:
+    """One line per batch (or for `batch` alone) comparing the two-pass forward with the joint one."""
+    joint = {r["batch"]: r for r in result["rows"] if r["part"] == "verifier" and "error" not in r}
+    lines = []
+    for b, t in result.get("two_pass", {}).items():
+        if batch is not None and int(b) != batch:
+            continue
+        if "error" in t:
+            lines.append(f"two-pass forward (prefill, then the rows over its cache), batch {b}: {t['error']}")
+            continue
+        vs = f" against the joint pass's {joint[int(b)]['median_ms']:.2f} ms" if int(b) in joint else ""
+        lines.append(f"two-pass forward (prefill, then the rows over its cache), batch {b}: {t['median_ms']:.2f} ms{vs}; "
+                     f"rewards vs joint {t['rel_diff_vs_joint']:.1e} relative"
+                     + ("" if t["passed"] else " **FAIL**"))
+    return lines
 
 
 def packing_lines(packing: dict) -> list[str]:
@@ -423,6 +447,7 @@ def markdown(result: dict) -> str:
         lines.append(f"attention check ({a['compared']}): max |diff| {a['max_abs_diff']:.2e}, argmax agrees "
                      f"{a['argmax_agrees']}; {a['criterion']}: " + ("PASS" if a["passed"] else "**FAIL**"))
     lines += packing_lines(result.get("attention_packing", {}))
+    lines += two_pass_lines(result)
     for c in result["check"]["runs"]:
         if "error" in c:
             lines.append(f"scoring check {c['dtype']}: not run ({c['error']}) **FAIL**")
@@ -597,6 +622,28 @@ def main(argv=None) -> int:
 
         sweep("verifier", batches, verifier_row, rows, save)
 
+        # The two-pass forward (prefill, then the rows over its cache: two products per Linear),
+        # what scoring ran before the joint pass, timed beside it so the change is a measured one.
+        two_pass = result["two_pass"] = {}
+        for b in sorted({args.num_candidates, max(batches)}):
+            tokens = jax.device_put(rng.integers(vocab - 256, vocab, (1, b, 7)).astype(np.int32))
+            call = (v_graphdef, v_state, v_image_dev, prompt_dev, tokens)
+            try:
+                r = measure(lambda: jax.block_until_ready(_score_cached(*call)), args.repeats)
+            except Exception as e:  # noqa: BLE001 -- only OOM is recorded; anything else is a bug
+                if not is_oom(e):
+                    raise
+                two_pass[str(b)] = {"error": oom_message(e)}
+                continue
+            joint, cached = (np.asarray(f(*call), np.float64) for f in (_score_shared, _score_cached))
+            rel = float(np.abs(cached - joint).max() / max(float(np.abs(joint).max()), 1e-30))
+            two_pass[str(b)] = {"median_ms": r["median_ms"], "rel_diff_vs_joint": rel,
+                                "passed": rel <= LAYOUT_TOLERANCE[dtype]}
+            print(f"verifier two-pass batch {b}: " + json.dumps(two_pass[str(b)]), file=sys.stderr)
+        result["check"]["two_pass_passed"] = all(t.get("passed", True) for t in two_pass.values())
+        result["check"]["passed"] = result["check"]["passed"] and result["check"]["two_pass_passed"]
+        save()
+
     if "robomonkey" in parts:
         step = make_robomonkey_step(sampler.graphdef, v_graphdef, vocab, args.num_samples, args.num_candidates)
 
@@ -627,6 +674,8 @@ def main(argv=None) -> int:
     if not result["check"]["passed"]:  # an fp32 check skipped for memory counts as not passed
         what = ("a packed attention layout disagrees with the unpacked one (see 'attention_packing')"
                 if result["check"].get("packing_passed") is False else
+                "the two-pass forward disagrees with the joint one (see 'two_pass')"
+                if result["check"].get("two_pass_passed") is False else
                 "prefix-shared scores disagree with full-sequence scoring or the einsum attention (see 'check')")
         print(f"bench_latency: {what}", file=sys.stderr)
         return 1

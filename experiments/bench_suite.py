@@ -336,9 +336,9 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, gemm_dtype, prefix
         # the step's Linear matmuls timed alone at their shapes.
         out.update(bench_train.time_parts(parts, state, batch, sz["steps"]))
         out["gemm"] = bench_train.time_gemms(bench_train.step_gemms(cfg, model, g, k, prefix, suffix, mode), gemm_dtype)
-        if mode == "grouped":  # what one joint pass per layer over prefix and candidate rows would run
-            out["gemm_merged"] = bench_train.time_gemms(
-                bench_train.step_gemms(cfg, model, g, k, prefix, suffix, mode, merged=True), gemm_dtype)
+        if mode == "grouped":  # the prefill-then-extend products the model ran before its joint pass
+            out["gemm_separate"] = bench_train.time_gemms(
+                bench_train.step_gemms(cfg, model, g, k, prefix, suffix, mode, separate=True), gemm_dtype)
     if mode == "grouped" and cfg.attention != "einsum":
         # Same weights (same seed), the einsum attention: the loss must agree to bf16 rounding.
         ref = bench_train.make_step(dataclasses.replace(cfg, attention="einsum"), mode, parts=True)
@@ -650,7 +650,7 @@ def _row(path, metric, measured, measured_s, floor, unit_fmt, target, peer=None,
 
 
 def rows_score(jobs_out, peak) -> list[dict]:
-    from experiments.bench_latency import packing_lines
+    from experiments.bench_latency import packing_lines, two_pass_lines
     from rmjax.models.verifier import verifier_preset
 
     res = jobs_out["score"].get("result")
@@ -675,6 +675,7 @@ def rows_score(jobs_out, peak) -> list[dict]:
                 f"{'passed' if res.get('check', {}).get('passed') else 'FAILED'}")
         if str(b) in res.get("attention_packing", {}):
             note += "; " + packing_lines({str(b): res["attention_packing"][str(b)]})[0]
+        note += "".join("; " + line for line in two_pass_lines(res, b))
         out.append(_row("score", f"{metric} ({v['preset']}, {v['dtype']}{attn}, prefix {prefix} + suffix {suffix} tokens)",
                         (fmt(ms) if ms else (r or {}).get("error", "missing")), ms, fl, fmt, target,
                         peer=(fmt(ps) if ps else (pr or {}).get("error", "missing")), peer_s=ps, note=note))
@@ -722,9 +723,9 @@ def rows_train(jobs_out, peak) -> list[dict]:
                      f"({_si(gm['flops'] / gm['seconds'], 'FLOP/s')}), so MFU can be at most "
                      f"{100 * w['flops'] / gm['seconds'] / peak['bf16']:.0f}% with these shapes on this card"
                      if peak else "")
-            if r.get("gemm_merged") and peak:
-                note += (f" (each decoder Linear over prefix and candidate rows at once: "
-                         f"{_seconds(r['gemm_merged']['seconds'])})")
+            if r.get("gemm_separate") and peak:
+                note += (f" (as two products per decoder Linear, prefix rows then candidate rows, the "
+                         f"layout before the joint pass: {_seconds(r['gemm_separate']['seconds'])})")
         if r.get("attention_alone"):
             shown = []
             for impl, a in r["attention_alone"].items():

@@ -152,17 +152,18 @@ def time_parts(parts: dict, state, args, steps: int) -> dict:
     return out
 
 
-def step_gemms(cfg, model, groups: int, k: int, prefix: int, suffix: int, mode: str, merged: bool = False) -> dict:
+def step_gemms(cfg, model, groups: int, k: int, prefix: int, suffix: int, mode: str, separate: bool = False) -> dict:
     """Every matrix product one training step runs, as {(M, K, N): count}: `model`'s Linear kernels
     and LoRA adapters, each at the rows that pass through it, in the forward pass, the input
     gradient (dX, [M, N] x [N, K]) and the weight gradient (dW, [K, M] x [M, N]) where the weight
     trains; remat adds a second forward of the rematerialized towers. Under LoRA the frozen ViT
     and projector need no backward at all (nothing before them trains). Attention's batched
-    products are left out (they are not Linear layers). In the grouped step the decoder's prefix
-    rows (G * prefix) and candidate rows (G * K * suffix) are separate products, as the model runs
-    them (prefill, then extend), and the prefill's last layer runs only its k and v projections;
-    `merged` counts each decoder Linear once over both row sets instead (what one joint pass per
-    layer would run). `experiments/bench_suite.py` times these shapes alone for the matmul floor."""
+    products are left out (they are not Linear layers). In the grouped step each decoder Linear
+    runs once over the prefix rows (G * prefix) and candidate rows (G * K * suffix) together, as
+    the model's joint pass does (`Decoder.prefill_extend`), except in the last layer, where only
+    k and v read the prefix rows; `separate` counts them as the two products per Linear the model
+    ran before that pass (prefill, then extend). `experiments/bench_suite.py` times these shapes
+    alone for the matmul floor."""
     from rmjax.models.lora import LoRALinear
 
     n_img = cfg.vit.num_patches + 1
@@ -186,9 +187,9 @@ def step_gemms(cfg, model, groups: int, k: int, prefix: int, suffix: int, mode: 
             return [dec_rows]
         p, s = groups * prefix, groups * k * suffix
         suffix_only = path[2] == last and path[4] not in ("k", "v")  # the prefill needs only the last k, v
-        if merged:
-            return [s if suffix_only else p + s]
-        return [s] if suffix_only else [p, s]
+        if separate:
+            return [s] if suffix_only else [p, s]
+        return [s if suffix_only else p + s]
 
     for path, node in nnx.iter_graph(model):
         tower = path[0] if path else ""

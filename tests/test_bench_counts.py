@@ -21,36 +21,38 @@ def gemms(**overrides):
 def test_full_fine_tuning_counts_forward_and_both_gradients():
     cfg, out = gemms()
     d, n_l = cfg.decoder, cfg.decoder.num_layers
-    p, s = G * T, G * K * S  # decoder rows: each prefix once (prefill), then every candidate's suffix (extend)
+    p, s = G * T, G * K * S  # decoder rows: each prefix once, every candidate's suffix; one product over both
     # q and o are 64 x 64 in `tiny`: forward [M,64]x[64,64] and dX [M,64]x[64,64] share a key. The
-    # prefill's last layer runs only k and v.
+    # last layer runs q, o and the MLP on the candidate rows only (the prefix's k and v are all it needs).
     assert d.width == d.num_heads * d.hd == 64
-    assert out[(s, 64, 64)] == n_l * 2 * 2 and out[(p, 64, 64)] == (n_l - 1) * 2 * 2
-    assert out[(64, s, 64)] == n_l * 2 and out[(64, p, 64)] == (n_l - 1) * 2  # their weight gradients
+    assert out[(p + s, 64, 64)] == (n_l - 1) * 2 * 2 and out[(s, 64, 64)] == 2 * 2
+    assert out[(64, p + s, 64)] == (n_l - 1) * 2 and out[(64, s, 64)] == 2  # their weight gradients
     kv = d.num_kv_heads * d.hd
-    for m in (p, s):  # k and v run at every layer on both row sets
-        assert out[(m, 64, kv)] == n_l * 2 and out[(m, kv, 64)] == n_l * 2 and out[(64, m, kv)] == n_l * 2
+    assert out[(p + s, 64, kv)] == n_l * 2 and out[(p + s, kv, 64)] == n_l * 2 and out[(64, p + s, kv)] == n_l * 2
     # The ViT's rows: one image per group, CLS + patches.
     n_img = G * (cfg.vit.num_patches + 1)
     assert out[(64, n_img, 128)] == cfg.vit.num_used_layers  # fc1 weight gradient (64 -> 128)
-    # Merged (one product per Linear over both row sets): the same FLOPs, in fewer, larger products.
-    merged = bench_train.step_gemms(cfg, build_verifier(cfg, 0), G, K, T, S, "grouped", merged=True)
-    assert merged[(p + s, 64, kv)] == n_l * 2 and merged[(s, 64, 64)] == 2 * 2 and merged[(p + s, 64, 64)] == (n_l - 1) * 4
+    # Separate (prefill, then extend: two products per Linear): the same FLOPs in more, smaller products.
+    separate = bench_train.step_gemms(cfg, build_verifier(cfg, 0), G, K, T, S, "grouped", separate=True)
+    assert separate[(s, 64, 64)] == n_l * 2 * 2 and separate[(p, 64, 64)] == (n_l - 1) * 2 * 2
+    for m in (p, s):  # k and v run at every layer on both row sets
+        assert separate[(m, 64, kv)] == n_l * 2 and separate[(64, m, kv)] == n_l * 2
     flops = lambda shapes: sum(2 * a * b * c * n for (a, b, c), n in shapes.items())  # noqa: E731
-    assert flops(merged) == flops(out)
+    assert flops(separate) == flops(out)
 
 
 def test_remat_adds_one_forward_and_lora_freezes_the_towers():
     cfg, plain = gemms()
     _, remat = gemms(remat=True)
-    s = G * K * S
-    assert remat[(s, 64, 64)] == plain[(s, 64, 64)] + cfg.decoder.num_layers * 2
+    s, ps = G * K * S, G * (T + K * S)
+    assert remat[(ps, 64, 64)] == plain[(ps, 64, 64)] + (cfg.decoder.num_layers - 1) * 2  # q, o: a second forward
+    assert remat[(s, 64, 64)] == plain[(s, 64, 64)] + 2  # the last layer's, on the candidate rows alone
     _, lora = gemms(lora=LoRAConfig(rank=8, alpha=2.0))
     n_img = G * (cfg.vit.num_patches + 1)
     # Frozen ViT: forward only, no weight gradient; frozen decoder kernels: no weight gradient.
-    assert (64, n_img, 128) not in lora and (64, s, 64) not in lora
-    assert lora[(s, 64, 8)] >= cfg.decoder.num_layers  # adapters A: forward (and dX of B's input)
-    assert (64, s, 8) in lora and (8, s, 64) in lora  # adapter weight gradients
+    assert (64, n_img, 128) not in lora and (64, s, 64) not in lora and (64, ps, 64) not in lora
+    assert lora[(ps, 64, 8)] >= cfg.decoder.num_layers  # adapters A: forward (and dX of B's input)
+    assert (64, ps, 8) in lora and (8, ps, 64) in lora  # adapter weight gradients
 
 
 @pytest.mark.parametrize("train", [False, True])
@@ -267,4 +269,4 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch):
     assert "error" in grouped["attention_alone"]["cudnn"]  # tried; the CPU has no cuDNN
     assert jnp.isfinite(grouped["loss"]) and grouped["step_s"] > 0 and grouped["comparisons"] == 2 * 28
     assert grouped["compile_s"] > 0
-    assert grouped["gemm"] and grouped["gemm_merged"] and grouped["trainable"] < grouped["params"]
+    assert grouped["gemm"] and grouped["gemm_separate"] and grouped["trainable"] < grouped["params"]

@@ -1,11 +1,15 @@
 """bench_latency's scoring path as the GPU run's score call runs it (bf16, LLaMA prompt lengths),
-at tiny size on the CPU: both scoring checks run and pass, and the table has both batches."""
+at tiny size on the CPU: both scoring checks run and pass, the table has both batches, and the
+two-pass forward (the layout before the joint pass) is timed beside it and held to its rewards."""
 
 import json
 
+import jax
 
-def test_score_call_in_bf16_checks_against_fp32_and_full_sequences(tmp_path):
+
+def test_score_call_in_bf16_checks_against_fp32_and_full_sequences(tmp_path, monkeypatch):
     from experiments import bench_latency
+    from rmjax.models.verifier import Verifier
 
     out = tmp_path / "score.json"
     rc = bench_latency.main(["--verifier-preset", "tiny", "--policy-preset", "tiny", "--parts", "verifier",
@@ -17,3 +21,12 @@ def test_score_call_in_bf16_checks_against_fp32_and_full_sequences(tmp_path):
     assert r["check"]["bfloat16_vs_float32"]["max_abs_diff"] > 0  # the bf16 run really was bf16
     assert [row["batch"] for row in r["rows"] if row.get("part") == "verifier"] == [4, 8]
     assert all(row["actions_per_s"] > 0 for row in r["rows"])
+    assert sorted(r["two_pass"]) == ["16", "8"] and all(t["passed"] and t["median_ms"] > 0 for t in r["two_pass"].values())
+    right = Verifier.score_cached
+    monkeypatch.setattr(Verifier, "score_cached", lambda self, *a: right(self, *a) * 1.1)  # a planted bug
+    jax.clear_caches()  # so the jitted scorers trace the patched method
+    rc = bench_latency.main(["--verifier-preset", "tiny", "--policy-preset", "tiny", "--parts", "verifier",
+                             "--batches", "4", "--num-candidates", "4", "--repeats", "1", "--no-fp32-check",
+                             "--out", str(out)])
+    r = json.loads(out.read_text())
+    assert rc == 1 and r["check"]["two_pass_passed"] is False and not r["two_pass"]["4"]["passed"]

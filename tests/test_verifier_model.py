@@ -69,7 +69,8 @@ def test_shapes_and_dtypes(tiny):
 
 
 def test_prefix_shared_equals_full_sequences(tiny):
-    """The cached path equals running each of the G*K full sequences alone (fp32), with prefixes of
+    """The prefix-shared forward (the joint pass) and its two-pass form through the prefix cache
+    (`score_cached`) equal running each of the G*K full sequences alone (fp32), with prefixes of
     different instruction lengths padded to one width."""
     images, prompt, tokens, _ = _inputs()
     lengths = prompt.prefix_mask.sum(1)
@@ -77,6 +78,7 @@ def test_prefix_shared_equals_full_sequences(tiny):
     shared = forward(tiny, images, prompt, tokens)
     full = forward_full(tiny, images, prompt, tokens)
     assert _rel(shared, full) <= 1e-5
+    assert _rel(nnx.jit(lambda m, *a: m.score_cached(*a))(tiny, images, prompt, tokens), full) <= 1e-5
 
 
 def test_padding_changes_nothing_and_score(tiny):
@@ -164,6 +166,38 @@ def test_fused_attention_masks_and_cudnn_padding_change_nothing():
                 assert _rel(a, b) <= 1e-5 if np.any(np.asarray(b)) else not np.any(np.asarray(a))
     with pytest.raises(ValueError, match="one for all rows"):
         _fused_attention(q, k, v, causal & own_valid[:, :, None, :], (sk, sv, smask), "xla")
+
+
+@pytest.mark.parametrize("attention,remat", [("einsum", False), ("einsum", True), ("xla", False)])
+def test_joint_prefix_and_rows_pass_equals_prefill_then_extend(attention, remat):
+    """`Decoder.prefill_extend` (each layer's Linear products once over the prefix and candidate
+    rows together) gives what the prefill, then the extend over its cache, gives: outputs and
+    every parameter's and input's gradient, with prefixes padded differently per group, GQA heads,
+    under remat, and through the fused attention's code path."""
+    from rmjax.models.decoder import Decoder
+
+    cfg = DecoderConfig(vocab_size=64, width=32, num_layers=3, num_heads=4, num_kv_heads=2, mlp_dim=48)
+    with nnx.use_eager_sharding(False):  # no mesh here (as build_verifier)
+        dec = Decoder(cfg, remat=remat, attention=attention, rngs=nnx.Rngs(0))
+    rng = np.random.default_rng(1)
+    g, t, c, length = 2, 9, 3, 4
+    x = jnp.asarray(rng.normal(size=(g, t, cfg.width)), jnp.float32)
+    y = jnp.asarray(rng.normal(size=(g, c, length, cfg.width)), jnp.float32)
+    mask = jnp.arange(t)[None] < jnp.asarray([[9], [6]])  # valid-first
+    positions = jnp.broadcast_to(jnp.arange(t), (g, t))
+    y_pos = jnp.broadcast_to(mask.sum(1)[:, None, None] + jnp.arange(length), (g, c, length))
+    w = jnp.asarray(rng.normal(size=y.shape), jnp.float32)
+
+    def loss(fn):
+        return nnx.jit(nnx.value_and_grad(lambda m, x, y: jnp.sum(fn(m, x, y) * w), argnums=(0, 1, 2)))
+
+    got = loss(lambda m, x, y: m.prefill_extend(x, positions, mask, y, y_pos))(dec, x, y)
+    want = loss(lambda m, x, y: m.extend(y, y_pos, m.prefill(x, positions, mask), mask))(dec, x, y)
+    assert abs(float(got[0]) - float(want[0])) <= 1e-5 * abs(float(want[0]))
+    leaves = lambda grads: jax.tree.leaves(grads)  # noqa: E731  (model state, x, y)
+    assert len(leaves(got[1])) == len(leaves(want[1])) > 3
+    for a, b in zip(leaves(got[1]), leaves(want[1])):  # the token embedding is unused here: zero in both
+        assert _rel(a, b) <= 1e-5 if np.any(np.asarray(b)) else not np.any(np.asarray(a))
 
 
 def _shared_inputs(g=2, c=4, length=5, kv=2, r=2, hd=8, t=7, seed=0):

@@ -363,6 +363,29 @@ class Attention(nnx.Module):
         out = attention(q, k, v, mask, shared, self.impl)
         return self.o(out.reshape(g, c, length, cfg.num_heads * cfg.hd)), (k, v)
 
+    def joint(self, h, positions, t: int, c: int, prefix_mask, key_mask, last: bool):
+        """A group's prefix and its C rows through one product per projection: `h [G, T + C L, D]`
+        (normed: the prefix's T tokens, then the rows' L each), `positions [G, T + C L]`,
+        `prefix_mask [G, 1, T, T]` (causal & key-valid), `key_mask [G, T]` -> `[G, T + C L, D]`; with
+        `last`, `[G, C L, D]` (after the last layer only the prefix's keys and values are read).
+        The prefix attends causally to itself, each row to the prefix and causally to its own L."""
+        cfg = self.cfg
+        g, n, _ = h.shape
+        length = (n - t) // c
+        kv, r, hd = cfg.num_kv_heads, cfg.num_heads // cfg.num_kv_heads, cfg.hd
+        k, v = self.keys_values(h, positions)  # [G, T + C L, KV, hd]
+        rows = h[:, t:] if last else h
+        m = rows.shape[1]
+        q = rotary(self.q(rows).reshape(g, m, cfg.num_heads, hd), positions[:, n - m:], cfg.rope_theta)
+        q = q.reshape(g, m, kv, r, hd)
+        own = lambda x: x[:, -c * length:].reshape(g, c, length, *x.shape[2:])  # noqa: E731  [G, C, L, ...]
+        out = attention(own(q), own(k), own(v), _causal(length)[None, None], (k[:, :t], v[:, :t], key_mask), self.impl)
+        out = out.reshape(g, c * length, cfg.num_heads * hd)
+        if not last:
+            pre = attention(q[:, None, :t], k[:, None, :t], v[:, None, :t], prefix_mask, None, self.impl)
+            out = jnp.concatenate([pre.reshape(g, t, cfg.num_heads * hd), out], axis=1)
+        return self.o(out)
+
 
 class MLP(nnx.Module):
     """SwiGLU: `down(silu(gate(x)) * up(x))`."""
@@ -395,6 +418,13 @@ class DecoderLayer(nnx.Module):
         x = x + attended
         return x + self.mlp(self.mlp_norm(x)), kv
 
+    def joint(self, x, positions, prefix_mask, key_mask, *, t: int, c: int, last: bool):
+        """`x [G, T + C L, D]` (a prefix, then its C rows) -> the same (`[G, C L, D]` when `last`);
+        see `Attention.joint`."""
+        attended = self.attn.joint(self.attn_norm(x), positions, t, c, prefix_mask, key_mask, last)
+        x = (x[:, t:] if last else x) + attended
+        return x + self.mlp(self.mlp_norm(x))
+
 
 def _causal(length: int):
     return jnp.tril(jnp.ones((length, length), bool))
@@ -419,10 +449,10 @@ class Decoder(nnx.Module):
         """int ids `[...]` -> `[..., D]` in the compute dtype."""
         return jnp.take(self.embed_tokens[...], ids, axis=0).astype(self.dtype)
 
-    def _layer(self, layer, *args):
-        if self.remat:
-            return nnx.remat(lambda m, *a: m(*a))(layer, *args)
-        return layer(*args)
+    def _layer(self, layer, *args, joint: dict | None = None):
+        """`layer(*args)`, or `layer.joint(*args, **joint)`, under remat if the decoder has it."""
+        call = (lambda m, *a: m(*a)) if joint is None else (lambda m, *a: m.joint(*a, **joint))  # noqa: E731
+        return nnx.remat(call)(layer, *args) if self.remat else call(layer, *args)
 
     def __call__(self, x, positions, mask):
         """Full causal sequences: `x [B, T, D]`, `positions [B, T]`, key `mask [B, T]` -> normed `[B, T, D]`."""
@@ -446,6 +476,25 @@ class Decoder(nnx.Module):
         k, v = last.attn.keys_values(last.attn_norm(h), pos)
         cache.append((k[:, 0], v[:, 0]))
         return cache
+
+    def prefill_extend(self, x, positions, mask, y, y_positions):
+        """`extend(y, y_positions, prefill(x, positions, mask), mask)` in one pass: prefixes `x [G, T, D]`
+        (`positions [G, T]`, key `mask [G, T]`) and the rows that continue them `y [G, C, L, D]`
+        (`y_positions [G, C, L]`) -> normed `[G, C, L, D]`.
+
+        Each layer's Linear products run once over both row sets (`[G, T + C L, D]`) instead of once
+        per set: the weights are read once, not twice, and each product has the rows of both (a
+        few thousand at the paper's shapes, where a larger M runs nearer a GPU's peak; predicted
+        and pending measurement in BENCHMARKS.md, "Joint prefix + candidate pass"). The cache
+        itself is never kept."""
+        g, t, _ = x.shape
+        _, c, length, d = y.shape
+        h = jnp.concatenate([x.astype(self.dtype), y.astype(self.dtype).reshape(g, c * length, d)], axis=1)
+        pos = jnp.concatenate([positions, y_positions.reshape(g, c * length)], axis=1)
+        m = _causal(t)[None, None] & mask[:, None, None, :]
+        for i, layer in enumerate(self.layers):
+            h = self._layer(layer, h, pos, m, mask, joint=dict(t=t, c=c, last=i == len(self.layers) - 1))
+        return self.norm(h.reshape(g, c, length, d))
 
     def extend(self, x, positions, cache: Cache, cache_mask):
         """Rows that continue their group's cached prefix: `x [G, C, L, D]`, `positions [G, C, L]`,

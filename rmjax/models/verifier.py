@@ -2,17 +2,18 @@
 
     images uint8 [G, H, W, 3] ── preprocess ── ViT ── projector ── image tokens [G, N, D]
     PromptBatch (prefix text around the image) ────────────────┐
-                                                                ├─ decoder prefill, once per group
-                                                                │  -> KV cache of the prefix
-    action_tokens [G, K, 7] ‖ suffix text [S] ── K rows/group ──┴─ decoder extend (reads the cache)
+                                                                ├─ decoder: each layer runs the prefix
+                                                                │  (once per group) and the K rows,
+    action_tokens [G, K, 7] ‖ suffix text [S] ── K rows/group ──┴─ which read the prefix's keys/values
                                                                    -> final-norm hidden of the last
                                                                       token ── reward head -> [G, K]
 
 The prefix (image + instruction, the same for the K candidates of a state) runs once per group;
-each candidate runs only its `7 + S` suffix tokens against the cached keys/values. Training
-backpropagates through the same function (the cache is just intermediate activations), so train
-and test time share one forward. `score_full` is the reference without any cache: each of the
-G*K full sequences on its own; a test checks the two agree.
+each candidate runs only its `7 + S` suffix tokens against the prefix's keys/values, layer by
+layer in the same pass. Training backpropagates through the same function, so train and test time
+share one forward. `score_full` is the reference without any sharing: each of the G*K full
+sequences on its own; a test checks the two agree. `score_cached` is the same forward as a prefill
+and a cache read (two passes), the layout before the joint one.
 
 `score(model, image, instruction, actions, stats)` scores the K raw candidate actions of one state.
 Presets: `verifier_preset("tiny" | "small" | "1b" | "llava-7b")`.
@@ -219,19 +220,31 @@ class Verifier(nnx.Module):
         tail = jnp.broadcast_to(jnp.asarray(prompt.suffix_ids, jnp.int32), (g, k, prompt.suffix_ids.shape[0]))
         return jnp.concatenate([jnp.asarray(action_tokens, jnp.int32), tail], axis=-1)
 
-    def __call__(self, images, prompt: PromptBatch, action_tokens):
-        """Prefix-shared rewards: images uint8 `[G, H, W, 3]`, `prompt` of G states, `action_tokens
-        int32 [G, K, 7]` -> fp32 `[G, K]`. The prefix runs once per group; the K candidates as
-        `[G, K, 7 + S]` suffix rows over its KV cache. Differentiable end to end."""
+    def _decoder_inputs(self, images, prompt: PromptBatch, action_tokens):
+        """(prefix embeddings [G, T, D], key mask [G, T], positions [G, T], row embeddings
+        [G, K, 7 + S, D], row positions [G, K, 7 + S]) of the prefix-shared forward."""
         _check_inputs(images, prompt, action_tokens)
         x, mask, positions = self.prefix(images, prompt)
-        cache = self.decoder.prefill(x, positions, mask)
         ids = self.suffix_ids(prompt, action_tokens)
         start = mask.sum(axis=1).astype(jnp.int32)  # [G]: the first suffix token's position
         pos = start[:, None, None] + jnp.arange(ids.shape[-1], dtype=jnp.int32)
-        pos = jnp.broadcast_to(pos, ids.shape)
-        h = self.decoder.extend(self.decoder.embed(ids), pos, cache, mask)  # [G, K, L, D]
-        return self.head(h[:, :, -1])
+        return x, mask, positions, self.decoder.embed(ids), jnp.broadcast_to(pos, ids.shape)
+
+    def __call__(self, images, prompt: PromptBatch, action_tokens):
+        """Prefix-shared rewards: images uint8 `[G, H, W, 3]`, `prompt` of G states, `action_tokens
+        int32 [G, K, 7]` -> fp32 `[G, K]`. The prefix runs once per group; the K candidates as
+        `[G, K, 7 + S]` suffix rows over its keys and values (`Decoder.prefill_extend`: one product
+        per Linear over both). Differentiable end to end."""
+        x, mask, positions, rows, pos = self._decoder_inputs(images, prompt, action_tokens)
+        return self.head(self.decoder.prefill_extend(x, positions, mask, rows, pos)[:, :, -1])
+
+    def score_cached(self, images, prompt: PromptBatch, action_tokens):
+        """`__call__`'s rewards through the decoder's prefix cache: the prefill, then the K rows
+        over the cache (two products per Linear, one per row set). What `__call__` ran before its
+        joint pass; kept as that pass's reference and to time it against (bench_latency)."""
+        x, mask, positions, rows, pos = self._decoder_inputs(images, prompt, action_tokens)
+        cache = self.decoder.prefill(x, positions, mask)
+        return self.head(self.decoder.extend(rows, pos, cache, mask)[:, :, -1])
 
     def score_full(self, images, prompt: PromptBatch, action_tokens):
         """Reference rewards `[G, K]` without a cache: every candidate's whole sequence (prefix
