@@ -310,8 +310,9 @@ def time_packing(v_cfg, prefix: int, suffix: int, candidates, impl: str, repeats
     group of C candidates, `suffix` tokens each, over a `prefix`-token cache; the model's heads;
     random inputs in its compute dtype) for every pack `decoder._shared_packed` can take (the
     divisors of C), with `decoder.pack_size`'s pick beside them: the measurement its roofline
-    model is a guess at. Each pack's output is held to pack 1's (the unpacked layout, itself
-    checked against einsum through the whole model above) within `LAYOUT_TOLERANCE`; a pack the
+    model is a guess at; each also with one bias for all heads (`one_bias`) instead of the
+    product's per-head one. Each output is held to pack 1's (the unpacked layout, itself checked
+    against einsum through the whole model above) within `LAYOUT_TOLERANCE`; a layout the
     implementation refuses is recorded with its error."""
     from rmjax.models import decoder
 
@@ -327,20 +328,30 @@ def time_packing(v_cfg, prefix: int, suffix: int, candidates, impl: str, repeats
         sk, sv = (jax.random.normal(x, (1, prefix, kv, hd), dtype) for x in keys[3:5])
         smask = jnp.ones((1, prefix), bool)
         packs, ref = {}, None
-        for p in (p for p in range(1, c + 1) if c % p == 0):
-            fn = jax.jit(functools.partial(decoder._shared_packed, impl=impl, pad_to=pad_to, pack=p))
+
+        def one(p, per_head_bias):
+            """This layout's timing row, its output held to `ref` (pack 1's, once there is one)."""
+            fn = jax.jit(functools.partial(decoder._shared_packed, impl=impl, pad_to=pad_to, pack=p,
+                                           per_head_bias=per_head_bias))
             try:
                 row = measure(lambda: jax.block_until_ready(fn(q, k, v, mask, (sk, sv, smask))), repeats)
                 y = np.asarray(fn(q, k, v, mask, (sk, sv, smask)), np.float32)
-            except Exception as e:  # noqa: BLE001 -- a refused or out-of-memory pack is a result
-                packs[p] = {"error": oom_message(e) if is_oom(e) else f"{type(e).__name__}: {str(e)[:300]}"}
-                continue
-            ref = y if ref is None and p == 1 else ref
+            except Exception as e:  # noqa: BLE001 -- a refused or out-of-memory layout is a result
+                return {"error": oom_message(e) if is_oom(e) else f"{type(e).__name__}: {str(e)[:300]}"}, None
             row = {"ms_per_layer": row["median_ms"], "ms_all_layers": row["median_ms"] * d.num_layers}
             if ref is not None:
                 rel = float(np.abs(y - ref).max() / max(float(np.abs(ref).max()), 1e-30))
                 row.update(rel_diff_vs_pack1=rel, passed=rel <= LAYOUT_TOLERANCE[v_cfg.dtype])
-            packs[p] = row
+            return row, y
+
+        for p in (p for p in range(1, c + 1) if c % p == 0):
+            packs[p], y = one(p, True)
+            if p == 1 and y is not None:
+                ref = y
+                packs[p].update(rel_diff_vs_pack1=0.0, passed=True)
+            # The product's bias is per head (cuDNN's backward takes no other); one bias for all
+            # heads reads H times fewer bytes, if cuDNN's forward takes it.
+            packs[p]["one_bias"] = one(p, False)[0]
         out[str(c)] = {"picked": decoder.pack_size(c, suffix, prefix, kv, kv * r, hd, jnp.dtype(dtype).itemsize),
                        "shape": {"candidates": c, "suffix": suffix, "prefix": prefix, "heads": kv * r,
                                  "kv_heads": kv, "head_dim": hd, "impl": impl}, "packs": packs}
@@ -364,18 +375,26 @@ def two_pass_lines(result: dict, batch: int | None = None) -> list[str]:
     return lines
 
 
+def packing_rows(packing: dict):
+    """Every timed layout of `time_packing`'s result: each pack's row and its `one_bias` row."""
+    for res in packing.values():
+        for row in res["packs"].values():
+            yield row
+            yield row.get("one_bias", {})
+
+
 def packing_lines(packing: dict) -> list[str]:
+    def cell(row):
+        if "error" in row:
+            return "refused"
+        return f"{row['ms_all_layers']:.2f} ms" + ("" if row.get("passed", True) else " **FAIL**")
+
     lines = []
     for c, res in packing.items():
-        cells = []
-        for p, row in res["packs"].items():
-            if "error" in row:
-                cells.append(f"{p}: refused")
-                continue
-            mark = "" if row.get("passed", True) else " **FAIL**"
-            cells.append(f"{p}{'*' if int(p) == res['picked'] else ''}: {row['ms_all_layers']:.2f} ms{mark}")
-        lines.append(f"shared-block attention alone, {c} candidates, all layers, by pack (* = pack_size's pick): "
-                     + ", ".join(cells))
+        cells = [f"{p}{'*' if int(p) == res['picked'] else ''}: {cell(row)}"
+                 + (f" ({cell(row['one_bias'])})" if "one_bias" in row else "") for p, row in res["packs"].items()]
+        lines.append(f"shared-block attention alone, {c} candidates, all layers, by pack (* = pack_size's pick; "
+                     f"in brackets with one bias for all heads): " + ", ".join(cells))
     return lines
 
 
@@ -663,8 +682,7 @@ def main(argv=None) -> int:
         result["attention_packing"] = time_packing(v_cfg, v["prefix_tokens"], 7 + v["suffix_text_tokens"],
                                                    sorted({args.num_candidates, max(batches)}), attention,
                                                    args.repeats)
-        result["check"]["packing_passed"] = all(row.get("passed", True) for res in result["attention_packing"].values()
-                                                for row in res["packs"].values())
+        result["check"]["packing_passed"] = all(row.get("passed", True) for row in packing_rows(result["attention_packing"]))
         result["check"]["passed"] = result["check"]["passed"] and result["check"]["packing_passed"]
 
     machine["load_avg_end"] = os.getloadavg()

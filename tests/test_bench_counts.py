@@ -185,12 +185,14 @@ def test_packing_timings_check_each_pack_against_the_unpacked_layout(monkeypatch
     d = cfg.decoder
     assert out["picked"] == decoder.pack_size(K, S, T, d.num_kv_heads, d.num_heads, d.hd, 4)
     assert sorted(out["packs"]) == [1, 2, 4]
-    assert all(row["passed"] and row["ms_per_layer"] > 0 for row in out["packs"].values()), out
+    rows = list(bench_latency.packing_rows({str(K): out}))
+    assert len(rows) == 6 and all(row["passed"] and row["ms_per_layer"] > 0 for row in rows), out
     right = decoder._shared_packed
-    monkeypatch.setattr(decoder, "_shared_packed",
-                        lambda q, *a, pack=1, **kw: right(q * (1.5 if pack == 2 else 1.0), *a, pack=pack, **kw))
+    monkeypatch.setattr(decoder, "_shared_packed", lambda q, *a, pack=1, per_head_bias=True, **kw: right(
+        q * (1.5 if pack == 2 or not per_head_bias else 1.0), *a, pack=pack, per_head_bias=per_head_bias, **kw))
     out = bench_latency.time_packing(cfg, T, S, [K], "xla", repeats=1)[str(K)]
     assert [out["packs"][p]["passed"] for p in (1, 2, 4)] == [True, False, True]
+    assert not any(out["packs"][p]["one_bias"]["passed"] for p in (1, 2, 4))
     assert "2: " in bench_latency.packing_lines({str(K): out})[0] and "FAIL" in bench_latency.packing_lines({str(K): out})[0]
 
 

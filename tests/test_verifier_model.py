@@ -214,7 +214,8 @@ def test_packed_shared_attention_equals_einsum_at_every_pack():
     """Packing p of a group's C rows into one query sequence over [their own keys | the prefix]
     with a block-diagonal causal bias (`_shared_packed`) gives the einsum attention's outputs and
     gradients for every p dividing C (1: each row its own copy of the prefix; C: nothing copied),
-    with the prefix's padding differing by group and with the cuDNN path's padding to 8."""
+    with the prefix's padding differing by group, with the cuDNN path's padding to 8, and with
+    one bias for all heads (the variant `bench_latency.time_packing` tries on a GPU)."""
     from rmjax.models.decoder import _shared_packed, attention
 
     q, k, v, causal, (sk, sv, smask), weight = _shared_inputs()
@@ -224,12 +225,11 @@ def test_packed_shared_attention_equals_einsum_at_every_pack():
                                           argnums=(0, 1, 2, 3, 4)))
 
     want = loss(attention)(q, k, v, sk, sv)
-    for pack in (1, 2, 4):
-        for pad_to in (1, 8):
-            got = loss(lambda *a: _shared_packed(*a, "xla", pad_to, pack))(q, k, v, sk, sv)
-            assert abs(float(got[0]) - float(want[0])) <= 1e-5 * abs(float(want[0])), (pack, pad_to)
-            for a, b in zip(got[1], want[1]):
-                assert _rel(a, b) <= 1e-5, (pack, pad_to)
+    for pack, pad_to, per_head in [(p, 1, True) for p in (1, 2, 4)] + [(2, 8, True), (4, 8, False), (1, 1, False)]:
+        got = loss(lambda *a: _shared_packed(*a, "xla", pad_to, pack, per_head))(q, k, v, sk, sv)
+        assert abs(float(got[0]) - float(want[0])) <= 1e-5 * abs(float(want[0])), (pack, pad_to, per_head)
+        for a, b in zip(got[1], want[1]):
+            assert _rel(a, b) <= 1e-5, (pack, pad_to, per_head)
 
 
 def test_fused_attention_packs_rows_for_scoring_and_not_under_a_gradient(monkeypatch):

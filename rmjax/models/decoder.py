@@ -244,10 +244,12 @@ def _fused_attention(q, k, v, mask, shared, impl: str, pad_to: int | None = None
     return _shared_block(q, k, v, mask, shared, impl, pad_to)
 
 
-def _biased_attention(qf, kf, vf, allowed, lengths, impl: str, pad_to: int):
+def _biased_attention(qf, kf, vf, allowed, lengths, impl: str, pad_to: int, per_head_bias: bool = True):
     """`jax.nn.dot_product_attention` of qf [B, Q, H, hd] over kf, vf [B, S, KV, hd] where
     `allowed` [Q, S] (the same for every batch row) and key s < lengths [B] hold, with Q and S
-    padded to multiples of `pad_to`. Returns [B, Q, H, hd]."""
+    padded to multiples of `pad_to`. Returns [B, Q, H, hd]. The bias is [1, H, Q, S], the shape
+    cuDNN's backward takes; `per_head_bias=False` passes [1, 1, Q, S] (H times fewer bytes to read),
+    which only `bench_latency.time_packing` uses until a GPU run shows cuDNN's forward takes it."""
     n_q = qf.shape[1]
     extra_q, extra_k = -n_q % pad_to, -kf.shape[1] % pad_to
     if extra_q or extra_k:
@@ -255,13 +257,13 @@ def _biased_attention(qf, kf, vf, allowed, lengths, impl: str, pad_to: int):
         qf, kf, vf = seq(qf, extra_q), seq(kf, extra_k), seq(vf, extra_k)
         allowed = jnp.pad(allowed, ((0, extra_q), (0, extra_k)), constant_values=True)  # beyond `lengths`
     bias = jnp.where(allowed, 0.0, _BIAS_MASKED).astype(qf.dtype)
-    bias = jnp.broadcast_to(bias, (1, qf.shape[2], *allowed.shape))  # per head: what cuDNN's backward takes
+    bias = jnp.broadcast_to(bias, (1, qf.shape[2] if per_head_bias else 1, *allowed.shape))
     out = jax.nn.dot_product_attention(qf, kf.astype(qf.dtype), vf.astype(qf.dtype), bias=bias,
                                        key_value_seq_lengths=lengths.astype(jnp.int32), implementation=impl)
     return out[:, :n_q]
 
 
-def _shared_packed(q, k, v, mask, shared, impl: str, pad_to: int, pack: int = 1):
+def _shared_packed(q, k, v, mask, shared, impl: str, pad_to: int, pack: int = 1, per_head_bias: bool = True):
     """Shared-block attention with `pack` rows of a group as one query sequence of pack * L over
     keys [those rows' own pack * L | the group's prefix T], a block-diagonal causal bias
     [1, H, pack * L, pack * L + T] keeping each row to its own keys (`pack` divides C).
@@ -281,7 +283,7 @@ def _shared_packed(q, k, v, mask, shared, impl: str, pad_to: int, pack: int = 1)
     allowed = jnp.concatenate([own.reshape(lp, lp), jnp.ones((lp, t), bool)], axis=1)
     lengths = jnp.repeat(lp + smask.sum(-1), n)  # [G * n], group-major as the reshapes
     out = _biased_attention(q.reshape(g * n, lp, kv * r, hd), keys(sk, k), keys(sv, v), allowed, lengths,
-                            impl, pad_to)
+                            impl, pad_to, per_head_bias)
     return out.reshape(g, c, length, kv, r, hd)
 
 
