@@ -25,10 +25,14 @@ Three measurements, all for one observation (one robot, one control step):
 - policy sampling: the base policy (random weights) draws `batch` actions for the observation at
   T = 1 (context prefilled once, the `batch` samples decoded together over its KV cache);
 - verifier scoring: `batch` candidates of the observation scored in one call (ViT + prefix once,
-  each candidate as a 7 + S token suffix over the prefix's KV cache);
+  each candidate as a 7 + S token suffix over the prefix's keys and values, in the same pass);
 - the full RoboMonkey step: N̂ policy samples -> gripper vote + Gaussian -> K̂ candidates ->
   tokenize -> verifier scores -> argmax, as one jitted function, timed from host arrays (image,
   state) to the chosen action back on the host, so its Hz is what a robot loop would see.
+Beside the verifier rows, at K̂ and at the largest batch: the same scoring as two passes (the
+prefill, then the candidates over its cache: what ran before the joint pass, `two_pass`), and with
+a fused `--attention`, the shared-block attention alone in every packing of candidate rows
+(`attention_packing`); each held to the scoring it replaces, and timed after the rows themselves.
 Latency is the median of `--repeats` calls after two warm-up calls (the first compiles), each
 ended with `jax.block_until_ready`; throughput = batch / latency. A row that runs out of device
 memory is recorded as such (larger batches of that part are then skipped) instead of ending the run.
