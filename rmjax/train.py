@@ -437,13 +437,12 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
             # While the device runs step n: note the loader's position (batch n + 1 comes next, which
             # is what a checkpoint after step n must store) and prepare that batch on the host.
             loader_state = batches.get_state()
+            ran_out = None
             if done < cfg.steps:
                 try:
                     batch = task.prepare(_next_batch(batches, done, cfg.steps, run))
-                except BatchesRanOut:
-                    if jax.process_count() == 1:  # what was trained stays; several processes cannot agree to save
-                        run.save(done, state, loader_state, {"step": done})
-                    raise
+                except BatchesRanOut as e:  # step `done` is still checked, logged and (below) saved
+                    ran_out = e
             metrics = jax.device_get(metrics)
             if not math.isfinite(float(metrics["loss"])):
                 kept = run.manager.latest_step()
@@ -470,8 +469,12 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
                 last = record
                 t_log, groups_since = time.perf_counter(), 0
             stopping = stop.now(done)
-            if done % cfg.checkpoint_every == 0 or done == cfg.steps or stopping:
+            # Out of batches, one process saves what it trained; several cannot agree to save off schedule.
+            ran_out_save = ran_out is not None and jax.process_count() == 1
+            if done % cfg.checkpoint_every == 0 or done == cfg.steps or stopping or ran_out_save:
                 run.save(done, state, loader_state, {"step": done})
+            if ran_out is not None:
+                raise ran_out
             if stopping:
                 print(f"rmjax: SIGTERM: saved checkpoint {done} in {run.dir}; rerun the same command to resume",
                       file=sys.stderr)
