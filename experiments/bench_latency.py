@@ -348,7 +348,7 @@ def time_packing(v_cfg, prefix: int, suffix: int, candidates, impl: str, repeats
                 row.update(rel_diff_vs_pack1=rel, passed=rel <= LAYOUT_TOLERANCE[v_cfg.dtype])
             return row, y
 
-        for p in (p for p in range(1, c + 1) if c % p == 0):
+        for p in decoder.pack_choices(c):
             packs[p], y = one(p, True)
             if p == 1 and y is not None:
                 ref = y

@@ -4,8 +4,8 @@
 
 PHASE `first` trains 4 steps (checkpoints after steps 2 and 4), then the same run again in a
 second folder, RUN_DIR-again, in the same processes (a sweep's second `fit`: its barriers, its
-checkpoint manager and its signal handlers must not trip over the first's). PHASE `resume` first truncates
-checkpoint 4's files, so the same command must resume from checkpoint 2, each process at its own
+checkpoint manager and its signal handlers must not trip over the first's). PHASE `resume` first
+truncates checkpoint 4's files, so the same command must resume from checkpoint 2, each process at its own
 loader position, and redo steps 3 and 4 on the same batches. PHASE `long` trains 40 steps at
 0.15 s a batch, long enough for a test to send a SIGTERM partway.
 """

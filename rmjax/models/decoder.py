@@ -225,9 +225,10 @@ def _fused_attention(q, k, v, mask, shared, impl: str, pad_to: int | None = None
       by the batch, the prefix's padding as one padding length per batch entry, with rows packed
       into query sequences (`_shared_packed`): as many rows a sequence as `pack_size` finds
       fastest where no gradient is taken (scoring), one under differentiation (training); see
-      `_shared_block`. cuDNN with a bias in training takes only even lengths (an H100 refused 491), so for "cudnn"
-      query and key lengths are padded to a multiple of `pad_to` (default 8): padded keys lie
-      beyond the padding length, padded queries read every key and their outputs are dropped."""
+      `_shared_block`. cuDNN with a bias in training takes only even lengths (an H100 refused
+      491), so for "cudnn" query and key lengths are padded to a multiple of `pad_to` (default 8):
+      padded keys lie beyond the padding length, padded queries read every key and their outputs
+      are dropped."""
     g, c, length, kv, r, hd = q.shape
     if shared is None:
         rows = g * c
@@ -303,7 +304,12 @@ def pack_size(c: int, length: int, t: int, kv: int, heads: int, hd: int, itemsiz
     def cost(p):
         return (c // p) * (p * length + t) * (4 * kv * hd * itemsize
                                               + p * length * heads * (itemsize + 4 * hd / _FLOPS_PER_BYTE))
-    return min((p for p in range(1, c + 1) if c % p == 0), key=cost)
+    return min(pack_choices(c), key=cost)
+
+
+def pack_choices(c: int) -> list[int]:
+    """The packs `_shared_packed` takes for C rows a group: the divisors of C."""
+    return [p for p in range(1, c + 1) if c % p == 0]
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6))
@@ -355,12 +361,18 @@ class Attention(nnx.Module):
         v = self.v(h).reshape(*h.shape[:-1], cfg.num_kv_heads, cfg.hd)
         return rotary(k, positions, cfg.rope_theta), v
 
+    def queries(self, h, positions):
+        """`h [..., L, D]` (normed) -> q `[..., L, KV, R, hd]`, rotary applied, grouped by the
+        key/value head each reads."""
+        cfg = self.cfg
+        q = rotary(self.q(h).reshape(*h.shape[:-1], cfg.num_heads, cfg.hd), positions, cfg.rope_theta)
+        return q.reshape(*h.shape[:-1], cfg.num_kv_heads, cfg.num_heads // cfg.num_kv_heads, cfg.hd)
+
     def __call__(self, h, positions, mask, shared=None):
         """`h [G, C, L, D]` (normed), `positions [G, C, L]` -> (`[G, C, L, D]`, (k, v) `[G, C, L, KV, hd]`)."""
         cfg = self.cfg
         g, c, length, _ = h.shape
-        q = rotary(self.q(h).reshape(g, c, length, cfg.num_heads, cfg.hd), positions, cfg.rope_theta)
-        q = q.reshape(g, c, length, cfg.num_kv_heads, cfg.num_heads // cfg.num_kv_heads, cfg.hd)
+        q = self.queries(h, positions)
         k, v = self.keys_values(h, positions)
         out = attention(q, k, v, mask, shared, self.impl)
         return self.o(out.reshape(g, c, length, cfg.num_heads * cfg.hd)), (k, v)
@@ -374,18 +386,15 @@ class Attention(nnx.Module):
         cfg = self.cfg
         g, n, _ = h.shape
         length = (n - t) // c
-        kv, r, hd = cfg.num_kv_heads, cfg.num_heads // cfg.num_kv_heads, cfg.hd
         k, v = self.keys_values(h, positions)  # [G, T + C L, KV, hd]
-        rows = h[:, t:] if last else h
-        m = rows.shape[1]
-        q = rotary(self.q(rows).reshape(g, m, cfg.num_heads, hd), positions[:, n - m:], cfg.rope_theta)
-        q = q.reshape(g, m, kv, r, hd)
+        start = t if last else 0  # the last layer needs no prefix queries
+        q = self.queries(h[:, start:], positions[:, start:])  # [G, n - start, KV, R, hd]
         own = lambda x: x[:, -c * length:].reshape(g, c, length, *x.shape[2:])  # noqa: E731  [G, C, L, ...]
         out = attention(own(q), own(k), own(v), _causal(length)[None, None], (k[:, :t], v[:, :t], key_mask), self.impl)
-        out = out.reshape(g, c * length, cfg.num_heads * hd)
+        out = out.reshape(g, c * length, cfg.num_heads * cfg.hd)
         if not last:
             pre = attention(q[:, None, :t], k[:, None, :t], v[:, None, :t], prefix_mask, None, self.impl)
-            out = jnp.concatenate([pre.reshape(g, t, cfg.num_heads * hd), out], axis=1)
+            out = jnp.concatenate([pre.reshape(g, t, cfg.num_heads * cfg.hd), out], axis=1)
         return self.o(out)
 
 
