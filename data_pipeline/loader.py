@@ -105,12 +105,12 @@ def make_loader(cfg: LoaderConfig) -> grain.DataLoader | Iterator[dict]:
     # Our own contiguous slice rather than grain's shard options: those cut every shard to the
     # shortest one's length, leaving records unread (2 of 250 over 4 processes).
     lo, hi = shards.slice_bounds(len(source), index, count)
-    if cfg.num_epochs is not None and cfg.drop_remainder:
-        # Finite passes with the partial batch dropped: slices that differ by a record can give
-        # processes batch counts that differ by one (62 and 63 records at 21 a batch: 2 and 3), and
-        # the process with more would wait forever in a collective its peers never join. Every
-        # process reads the smallest slice's length (at most one record each left unread, about
-        # what dropping the remainder leaves anyway).
+    if cfg.num_epochs is not None and not cfg.pad_last:
+        # Finite passes: slices that differ by a record can give processes batch counts that differ
+        # by one (62 and 63 records at 21 a batch: 2 and 3 with the partial batch dropped, 2 and 3
+        # at 31 a batch with it kept), and the process with more would wait forever in a
+        # collective its peers never join. Every process reads the smallest slice's length (at most
+        # one record each left unread). `pad_last` evens the counts out by padding instead.
         hi = lo + len(source) // count
     if hi == lo:
         raise ConfigError(f"{cfg.prefs_dir!r} has {len(source)} groups, fewer than the {count} processes: "

@@ -312,12 +312,12 @@ LAYOUT_TOLERANCE = {"float32": 1e-5, "bfloat16": 2e-2}
 def time_packing(v_cfg, prefix: int, suffix: int, candidates, impl: str, repeats: int) -> dict:
     """Forward time of one decoder layer's shared-block attention at the scoring shapes (one
     group of C candidates, `suffix` tokens each, over a `prefix`-token cache; the model's heads;
-    random inputs in its compute dtype) for every pack `decoder._shared_packed` can take (the
-    divisors of C), with `decoder.pack_size`'s pick beside them: the measurement its roofline
-    model is a guess at; each also with one bias for all heads (`one_bias`) instead of the
-    product's per-head one. Each output is held to pack 1's (the unpacked layout, itself checked
-    against einsum through the whole model above) within `LAYOUT_TOLERANCE`; a layout the
-    implementation refuses is recorded with its error."""
+    random inputs in its compute dtype) for every pack `decoder.pack_choices` gives, with
+    `decoder.pack_size`'s pick beside them: the measurement its roofline model is a guess at;
+    each also with one bias for all heads (`one_bias`) instead of the product's per-head one.
+    Each output is held to the einsum attention's on the same inputs within `LAYOUT_TOLERANCE`
+    (`passed`). A layout the implementation refuses is recorded with its error; that fails the
+    check only for the pick, the layout scoring runs."""
     from rmjax.models import decoder
 
     d, dtype = v_cfg.decoder, DTYPES[v_cfg.dtype]
@@ -331,34 +331,29 @@ def time_packing(v_cfg, prefix: int, suffix: int, candidates, impl: str, repeats
         k, v = (jax.random.normal(x, (1, c, suffix, kv, hd), dtype) for x in keys[1:3])
         sk, sv = (jax.random.normal(x, (1, prefix, kv, hd), dtype) for x in keys[3:5])
         smask = jnp.ones((1, prefix), bool)
-        packs, ref = {}, None
+        ref = np.asarray(jax.jit(decoder.attention)(q, k, v, mask, (sk, sv, smask)), np.float32)
+        picked = decoder.pack_size(c, suffix, prefix, kv, kv * r, hd, jnp.dtype(dtype).itemsize)
 
         def one(p, per_head_bias):
-            """This layout's timing row, its output held to `ref` (pack 1's, once there is one)."""
+            """This layout's timing row, its output held to the einsum attention's."""
             fn = jax.jit(functools.partial(decoder._shared_packed, impl=impl, pad_to=pad_to, pack=p,
                                            per_head_bias=per_head_bias))
             try:
                 row = measure(lambda: jax.block_until_ready(fn(q, k, v, mask, (sk, sv, smask))), repeats)
                 y = np.asarray(fn(q, k, v, mask, (sk, sv, smask)), np.float32)
             except Exception as e:  # noqa: BLE001 -- a refused or out-of-memory layout is a result
-                return {"error": oom_message(e) if is_oom(e) else f"{type(e).__name__}: {str(e)[:300]}"}, None
-            row = {"ms_per_layer": row["median_ms"], "ms_all_layers": row["median_ms"] * d.num_layers}
-            if ref is not None:
-                rel = float(np.abs(y - ref).max() / max(float(np.abs(ref).max()), 1e-30))
-                row.update(rel_diff_vs_pack1=rel, passed=rel <= LAYOUT_TOLERANCE[v_cfg.dtype])
-            return row, y
+                error = oom_message(e) if is_oom(e) else f"{type(e).__name__}: {str(e)[:300]}"
+                return {"error": error, "passed": not (p == picked and per_head_bias)}
+            rel = float(np.abs(y - ref).max() / max(float(np.abs(ref).max()), 1e-30))
+            return {"ms_per_layer": row["median_ms"], "ms_all_layers": row["median_ms"] * d.num_layers,
+                    "rel_diff_vs_einsum": rel, "passed": rel <= LAYOUT_TOLERANCE[v_cfg.dtype]}
 
-        for p in decoder.pack_choices(c):
-            packs[p], y = one(p, True)
-            if p == 1 and y is not None:
-                ref = y
-                packs[p].update(rel_diff_vs_pack1=0.0, passed=True)
-            # The product's bias is per head (cuDNN's backward takes no other); one bias for all
-            # heads reads H times fewer bytes, if cuDNN's forward takes it.
-            packs[p]["one_bias"] = one(p, False)[0]
-        out[str(c)] = {"picked": decoder.pack_size(c, suffix, prefix, kv, kv * r, hd, jnp.dtype(dtype).itemsize),
+        # The product's bias is per head (cuDNN's backward takes no other); one bias for all heads
+        # reads H times fewer bytes, if cuDNN's forward takes it.
+        packs = {p: {**one(p, True), "one_bias": one(p, False)} for p in decoder.pack_choices(c)}
+        out[str(c)] = {"picked": picked, "packs": packs,
                        "shape": {"candidates": c, "suffix": suffix, "prefix": prefix, "heads": kv * r,
-                                 "kv_heads": kv, "head_dim": hd, "impl": impl}, "packs": packs}
+                                 "kv_heads": kv, "head_dim": hd, "impl": impl}}
     return out
 
 
@@ -389,9 +384,8 @@ def packing_rows(packing: dict):
 
 def packing_lines(packing: dict) -> list[str]:
     def cell(row):
-        if "error" in row:
-            return "refused"
-        return f"{row['ms_all_layers']:.2f} ms" + ("" if row.get("passed", True) else " **FAIL**")
+        what = "refused" if "error" in row else f"{row['ms_all_layers']:.2f} ms"
+        return what + ("" if row.get("passed", True) else " **FAIL**")
 
     lines = []
     for c, res in packing.items():
@@ -604,8 +598,8 @@ def main(argv=None) -> int:
             json.dump(result, f, indent=2)
 
     checks.append(check_scoring(v_graphdef, v_state, v_image_dev, prompt_dev, check_tokens, dtype))
-    result["check"] = {"compared": f"Verifier.__call__ on [1, {args.num_candidates}, 7] (one call, prefix-shared KV "
-                                   f"cache; the function timed below) vs Verifier.score_full on each [1, 1, 7] alone "
+    result["check"] = {"compared": f"Verifier.__call__ on [1, {args.num_candidates}, 7] (one call, the joint "
+                                   f"prefix + candidate pass; the function timed below) vs Verifier.score_full on each [1, 1, 7] alone "
                                    f"(the whole sequence, no cache)", "runs": checks}
     rounding = None
     if len(checks) == 2 and "shared_rewards" in checks[0]:
@@ -629,6 +623,7 @@ def main(argv=None) -> int:
         result["check"]["attention_vs_einsum"] = c
         result["check"]["passed"] = result["check"]["passed"] and c["passed"]
         print("check: " + json.dumps(c), file=sys.stderr)
+    result["check"]["scoring_passed"] = result["check"]["passed"]
     save()
 
     key = jax.random.key(args.seed)
@@ -694,12 +689,14 @@ def main(argv=None) -> int:
     print(markdown(result))
     print(f"wrote {out}", file=sys.stderr)
     if not result["check"]["passed"]:  # an fp32 check skipped for memory counts as not passed
-        what = ("a packed attention layout disagrees with the unpacked one (see 'attention_packing')"
-                if result["check"].get("packing_passed") is False else
-                "the two-pass forward disagrees with the joint one (see 'two_pass')"
-                if result["check"].get("two_pass_passed") is False else
-                "prefix-shared scores disagree with full-sequence scoring or the einsum attention (see 'check')")
-        print(f"bench_latency: {what}", file=sys.stderr)
+        failed = [what for key, what in [
+            ("packing_passed", "a packed attention layout disagrees with the einsum attention, or the picked one "
+                               "was refused (see 'attention_packing')"),
+            ("two_pass_passed", "the two-pass forward disagrees with the joint one (see 'two_pass')"),
+            ("scoring_passed", "prefix-shared scores disagree with full-sequence scoring or the einsum attention "
+                               "(see 'check')")] if result["check"].get(key) is False]
+        for what in failed:
+            print(f"bench_latency: {what}", file=sys.stderr)
         return 1
     return 0
 

@@ -449,8 +449,9 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
                 raise NonFiniteLoss(f"non-finite loss ({metrics['loss']}) at step {done}; stopped without saving "
                                     f"it, last good checkpoint: {kept if kept is not None else 'none'}")
             bar.update(1)
-            evaluate_now = eval_step is not None and (done % cfg.eval_every == 0 or done == cfg.steps)
-            if done % cfg.log_every == 0 or done == cfg.steps or evaluate_now:
+            last_step = done == cfg.steps or ran_out is not None  # the run's last: logged and evaluated
+            evaluate_now = eval_step is not None and (done % cfg.eval_every == 0 or last_step)
+            if done % cfg.log_every == 0 or last_step or evaluate_now:
                 dt = time.perf_counter() - t_log
                 record = {"step": done, "loss": float(metrics["loss"]),
                           "pairwise_accuracy": float(metrics["pairwise_accuracy"]),

@@ -173,10 +173,11 @@ def test_scoring_attention_check_catches_a_wrong_fused_attention(monkeypatch):
     jax.clear_caches()
 
 
-def test_packing_timings_check_each_pack_against_the_unpacked_layout(monkeypatch):
-    """bench_latency's attention-packing figure times every pack dividing the candidate count,
-    records `pack_size`'s pick, passes the real packs and fails one with a planted bug (rows
-    packed two by two reading their queries scaled)."""
+def test_packing_timings_check_each_pack_against_the_einsum_attention(monkeypatch):
+    """bench_latency's attention-packing figure times every pack of `pack_choices`, records
+    `pack_size`'s pick, passes the real packs and fails one with a planted bug (rows packed two by
+    two reading their queries scaled, pack 1 too, so a comparison with pack 1 would miss it); a
+    refused layout is a result, except for the pick, the layout scoring runs."""
     from experiments import bench_latency
     from rmjax.models import decoder
 
@@ -189,11 +190,21 @@ def test_packing_timings_check_each_pack_against_the_unpacked_layout(monkeypatch
     assert len(rows) == 6 and all(row["passed"] and row["ms_per_layer"] > 0 for row in rows), out
     right = decoder._shared_packed
     monkeypatch.setattr(decoder, "_shared_packed", lambda q, *a, pack=1, per_head_bias=True, **kw: right(
-        q * (1.5 if pack == 2 or not per_head_bias else 1.0), *a, pack=pack, per_head_bias=per_head_bias, **kw))
+        q * (1.5 if pack in (1, 2) or not per_head_bias else 1.0), *a, pack=pack, per_head_bias=per_head_bias, **kw))
     out = bench_latency.time_packing(cfg, T, S, [K], "xla", repeats=1)[str(K)]
-    assert [out["packs"][p]["passed"] for p in (1, 2, 4)] == [True, False, True]
+    assert [out["packs"][p]["passed"] for p in (1, 2, 4)] == [False, False, True]
     assert not any(out["packs"][p]["one_bias"]["passed"] for p in (1, 2, 4))
     assert "2: " in bench_latency.packing_lines({str(K): out})[0] and "FAIL" in bench_latency.packing_lines({str(K): out})[0]
+
+    def refuse(q, *a, pack=1, **kw):
+        if pack != 1:
+            raise ValueError("planted: this layout is refused")
+        return right(q, *a, pack=pack, **kw)
+
+    monkeypatch.setattr(decoder, "_shared_packed", refuse)
+    out = bench_latency.time_packing(cfg, T, S, [K], "xla", repeats=1)[str(K)]
+    assert out["picked"] != 1 and "error" in out["packs"][out["picked"]]
+    assert [out["packs"][p]["passed"] for p in (1, 2, 4)] == [p != out["picked"] for p in (1, 2, 4)]
 
 
 def test_suite_packs_what_ran_before_a_cut_off(tmp_path):

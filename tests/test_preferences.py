@@ -209,13 +209,13 @@ def test_loader_every_group_once_per_epoch_across_two_processes(debug_prefs):
 def test_loader_finite_passes_give_every_process_the_same_batch_count(debug_prefs):
     """250 groups over 4 processes are slices of 62, 63, 62, 63; at 21 a batch with the partial
     batch dropped those would be 2 and 3 batches, and a process with one more batch than its peers
-    waits forever in that step's collective. Every process gets the same count, the records of
-    each still its own."""
-    for epochs, want in ((1, 2), (2, 5)):
+    waits forever in that step's collective (at 31 a batch with it kept: 2 and 3 as well). Every
+    process gets the same count, the records of each still its own."""
+    for epochs, per_batch, drop, want in ((1, 21, True, 2), (2, 21, True, 5), (1, 31, False, 2)):
         counts, seen = [], []
         for p in range(4):
-            cfg = LoaderConfig(debug_prefs, groups_per_batch=21, image_size=(8, 8), seed=2, num_epochs=epochs,
-                               process_index=p, process_count=4)
+            cfg = LoaderConfig(debug_prefs, groups_per_batch=per_batch, image_size=(8, 8), seed=2, num_epochs=epochs,
+                               drop_remainder=drop, process_index=p, process_count=4)
             batches = list(make_loader(cfg))
             counts.append(len(batches))
             seen.append({(e, s) for b in batches for e, s in zip(b["episode"].tolist(), b["step"].tolist())})

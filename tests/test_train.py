@@ -137,20 +137,23 @@ def test_eval_runs_on_its_own_schedule(prefs, tmp_path):
 
 def test_batches_running_out_before_the_last_step_is_a_clear_error_that_keeps_what_was_trained(prefs, tmp_path):
     """A loader of one pass (num_epochs=1) with fewer batches than the run's steps: `fit` saves the
-    steps it trained and says where the batches ended and what to change (not a bare
-    StopIteration); rerunning resumes at that checkpoint and says the same at once."""
+    steps it trained, logs that last step (off the log schedule) and says where the batches ended
+    and what to change (not a bare StopIteration); rerunning resumes at that checkpoint and says
+    the same at once."""
     from rmjax.train import BatchesRanOut
 
     loader = LoaderConfig(prefs, groups_per_batch=8, image_size=(8, 8), vocab_size=toy_reward.V, seed=1,
                           num_epochs=1, process_index=0, process_count=1)
     count = sum(1 for _ in make_loader(loader))
-    cfg = TrainConfig(steps=count + 3, groups_per_batch=8, checkpoint_every=100, async_checkpoints=False)
+    cfg = TrainConfig(steps=count + 3, groups_per_batch=8, checkpoint_every=100, log_every=100,
+                      async_checkpoints=False)
     out = str(tmp_path / "run")
     for _ in range(2):
         with pytest.raises(BatchesRanOut, match=f"ran out after step {count} of {count + 3} \\(saved.*num_epochs=None"):
             fit(toy_reward.task(), cfg, out, resolved(cfg, loader=loader), lambda: iter(make_loader(loader)),
                 progress=False)
         assert steps_saved(out) == [count]
+        assert [json.loads(line)["step"] for line in open(os.path.join(out, "metrics.jsonl"))] == [count]
 
 
 def test_corrupt_run_config_is_exit_2(prefs, tmp_path):

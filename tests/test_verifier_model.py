@@ -213,23 +213,26 @@ def _shared_inputs(g=2, c=4, length=5, kv=2, r=2, hd=8, t=7, seed=0):
 def test_packed_shared_attention_equals_einsum_at_every_pack():
     """Packing p of a group's C rows into one query sequence over [their own keys | the prefix]
     with a block-diagonal causal bias (`_shared_packed`) gives the einsum attention's outputs and
-    gradients for every p dividing C (1: each row its own copy of the prefix; C: nothing copied),
-    with the prefix's padding differing by group, with the cuDNN path's padding to 8, and with
-    one bias for all heads (the variant `bench_latency.time_packing` tries on a GPU)."""
+    gradients for every p (1: each row its own copy of the prefix; C: nothing copied; a p not
+    dividing C: the last sequence filled up with zero rows), with the prefix's padding differing
+    by group, with the cuDNN path's padding to 8, and with one bias for all heads (the variant
+    `bench_latency.time_packing` tries on a GPU)."""
     from rmjax.models.decoder import _shared_packed, attention
 
-    q, k, v, causal, (sk, sv, smask), weight = _shared_inputs()
+    cases = [(4, (p, 1, True)) for p in (1, 2, 4)] + [(4, (2, 8, True)), (4, (4, 8, False)), (4, (1, 1, False))]
+    cases += [(5, (p, 1, True)) for p in (2, 4)] + [(5, (4, 8, False))]
+    for c, (pack, pad_to, per_head) in cases:
+        q, k, v, causal, (sk, sv, smask), weight = _shared_inputs(c=c)
 
-    def loss(fn):
-        return jax.jit(jax.value_and_grad(lambda q, k, v, sk, sv: jnp.sum(fn(q, k, v, causal, (sk, sv, smask)) * weight),
-                                          argnums=(0, 1, 2, 3, 4)))
+        def loss(fn):
+            return jax.jit(jax.value_and_grad(
+                lambda q, k, v, sk, sv: jnp.sum(fn(q, k, v, causal, (sk, sv, smask)) * weight), argnums=(0, 1, 2, 3, 4)))
 
-    want = loss(attention)(q, k, v, sk, sv)
-    for pack, pad_to, per_head in [(p, 1, True) for p in (1, 2, 4)] + [(2, 8, True), (4, 8, False), (1, 1, False)]:
+        want = loss(attention)(q, k, v, sk, sv)
         got = loss(lambda *a: _shared_packed(*a, "xla", pad_to, pack, per_head))(q, k, v, sk, sv)
-        assert abs(float(got[0]) - float(want[0])) <= 1e-5 * abs(float(want[0])), (pack, pad_to, per_head)
+        assert abs(float(got[0]) - float(want[0])) <= 1e-5 * abs(float(want[0])), (c, pack, pad_to, per_head)
         for a, b in zip(got[1], want[1]):
-            assert _rel(a, b) <= 1e-5, (pack, pad_to, per_head)
+            assert _rel(a, b) <= 1e-5, (c, pack, pad_to, per_head)
 
 
 def test_fused_attention_packs_rows_for_scoring_and_not_under_a_gradient(monkeypatch):
@@ -243,6 +246,7 @@ def test_fused_attention_packs_rows_for_scoring_and_not_under_a_gradient(monkeyp
     from rmjax.models import decoder
 
     assert decoder.pack_size(16, 33, 636, 32, 32, 128) == 16
+    assert decoder.pack_size(127, 33, 636, 32, 32, 128) == 16  # a prime count packs as the next even one
     assert decoder.pack_size(4, 64, 8, 32, 32, 128) == 1
     q, k, v, causal, shared, weight = _shared_inputs(c=8, length=3, t=40)
     g, c, length, kv, _, hd = q.shape

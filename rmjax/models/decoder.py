@@ -267,14 +267,19 @@ def _biased_attention(qf, kf, vf, allowed, lengths, impl: str, pad_to: int, per_
 def _shared_packed(q, k, v, mask, shared, impl: str, pad_to: int, pack: int = 1, per_head_bias: bool = True):
     """Shared-block attention with `pack` rows of a group as one query sequence of pack * L over
     keys [those rows' own pack * L | the group's prefix T], a block-diagonal causal bias
-    [1, H, pack * L, pack * L + T] keeping each row to its own keys (`pack` divides C).
+    [1, H, pack * L, pack * L + T] keeping each row to its own keys. Where `pack` does not divide
+    C the last sequence of a group is filled up with zero rows, whose outputs are dropped (no real
+    row reads their keys: the bias keeps each row to its own block).
 
     pack = 1: each row is a batch entry with its own copy of the prefix ([G * C, L + T] keys).
     pack = C: a group is one batch entry, nothing copied. Packing p rows copies the prefix p times
     less, but computes (p L + T) / (L + T) times the scores (the off-diagonal blocks, masked) and
     reads a bias p (p L + T) / (L + T) times larger; `pack_size` weighs the two."""
     g, c, length, kv, r, hd = q.shape
-    n, lp = c // pack, pack * length  # sequences per group, queries per sequence
+    n, lp = -(-c // pack), pack * length  # sequences per group, queries per sequence
+    if n * pack != c:
+        fill = lambda x: jnp.pad(x, ((0, 0), (0, n * pack - c)) + ((0, 0),) * (x.ndim - 2))  # noqa: E731
+        q, k, v = fill(q), fill(k), fill(v)
     sk, sv, smask = shared
     t = sk.shape[1]
     keys = lambda x, own: jnp.concatenate(  # noqa: E731  [G * n, lp + T, KV, hd]: own keys, then the prefix
@@ -285,7 +290,7 @@ def _shared_packed(q, k, v, mask, shared, impl: str, pad_to: int, pack: int = 1,
     lengths = jnp.repeat(lp + smask.sum(-1), n)  # [G * n], group-major as the reshapes
     out = _biased_attention(q.reshape(g * n, lp, kv * r, hd), keys(sk, k), keys(sv, v), allowed, lengths,
                             impl, pad_to, per_head_bias)
-    return out.reshape(g, c, length, kv, r, hd)
+    return out.reshape(g, n * pack, length, kv, r, hd)[:, :c]
 
 
 # H100 bf16 dense FLOPs per byte of HBM traffic (989 TFLOP/s over 3.35 TB/s): what a memory pass
@@ -294,22 +299,25 @@ _FLOPS_PER_BYTE = 300.0
 
 
 def pack_size(c: int, length: int, t: int, kv: int, heads: int, hd: int, itemsize: int = 2) -> int:
-    """The divisor p of C that `_shared_packed` runs fastest with, by a roofline model in bytes
-    per group: (C / p) sequences of (p L + T) keys, each key costing its K and V written and read
-    (4 kv hd itemsize), each of its p L H scores the bias read (itemsize) plus 4 hd FLOPs.
+    """The pack p of `pack_choices(C)` that `_shared_packed` runs fastest with, by a roofline model
+    in bytes per group: ceil(C / p) sequences of (p L + T) keys, each key costing its K and V
+    written and read (4 kv hd itemsize), each of its p L H scores the bias read (itemsize) plus
+    4 hd FLOPs.
 
     At the llava-7b scoring shape (L = 33, T = 636, 32 heads of 128) this picks 16 for 16
-    candidates (111 MB against 393 MB at p = 1) and 16 for 128; BENCHMARKS.md has the
-    measured times of every p ("Packed shared-block attention")."""
+    candidates (111 MB against 393 MB at p = 1) and 16 for 128 (and for 127: the filled-up last
+    pack costs what a 128th row would); BENCHMARKS.md has the measured times of every p
+    ("Packed shared-block attention")."""
     def cost(p):
-        return (c // p) * (p * length + t) * (4 * kv * hd * itemsize
-                                              + p * length * heads * (itemsize + 4 * hd / _FLOPS_PER_BYTE))
+        return -(-c // p) * (p * length + t) * (4 * kv * hd * itemsize
+                                                + p * length * heads * (itemsize + 4 * hd / _FLOPS_PER_BYTE))
     return min(pack_choices(c), key=cost)
 
 
 def pack_choices(c: int) -> list[int]:
-    """The packs `_shared_packed` takes for C rows a group: the divisors of C."""
-    return [p for p in range(1, c + 1) if c % p == 0]
+    """The packs `pack_size` weighs (and `bench_latency` times) for C rows a group: the divisors of
+    C and the powers of two below it, so a prime C is not left with 1 and C alone."""
+    return sorted({p for p in range(1, c + 1) if c % p == 0} | {1 << i for i in range(c.bit_length()) if 1 << i < c})
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6))
