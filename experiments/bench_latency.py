@@ -70,6 +70,7 @@ from flax import nnx
 
 from experiments.bench_oom import is_oom, oom_message
 from rmjax import actions
+from rmjax.fileio import atomic_write_text
 from rmjax.actions import BRIDGE_V2_STATS, ActionStats
 from rmjax.instructions import encode_instructions
 from rmjax.models import policy as policy_lib
@@ -594,8 +595,7 @@ def main(argv=None) -> int:
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
 
     def save():  # after every row, so an interrupted or crashed run keeps what it measured
-        with open(out, "w") as f:
-            json.dump(result, f, indent=2)
+        atomic_write_text(out, json.dumps(result, indent=2))
 
     checks.append(check_scoring(v_graphdef, v_state, v_image_dev, prompt_dev, check_tokens, dtype))
     result["check"] = {"compared": f"Verifier.__call__ on [1, {args.num_candidates}, 7] (one call, the joint "

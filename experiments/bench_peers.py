@@ -46,6 +46,7 @@ import numpy as np  # noqa: E402
 
 from experiments.bench_oom import is_oom, oom_message  # noqa: E402
 from experiments.bench_latency import INSTRUCTION, LLAMA_SUFFIX_TOKENS, LLAMA_TEXT_TOKENS, shorten_prompt  # noqa: E402
+from rmjax.fileio import atomic_write_text  # noqa: E402
 
 
 # ---------------------------------------------------------------------------------------------
@@ -231,8 +232,9 @@ def bench_train(args) -> dict:
     lengths = prompt_lengths(cfg, args.llama_lengths)
     cuda = device.startswith("cuda")
     # Full fine-tuning keeps fp32 master weights and computes in bf16 under autocast (as rmjax's
-    # bf16 runs do); under LoRA the frozen base is stored in the compute dtype and PEFT keeps the
-    # adapters in fp32 (its default), the usual LLaVA-RLHF setup.
+    # bf16 runs do); under LoRA the frozen base is stored in the compute dtype and PEFT makes the
+    # adapters in the base layer's dtype (bf16 on a GPU; seen under peft 0.22), as rmjax's
+    # adapters and their Adam state are there.
     store = dtype if args.lora_rank else torch.float32
     model, config = build_reward_model(cfg, device, store)
     if args.lora_rank:
@@ -328,8 +330,7 @@ def main(argv=None) -> int:
     result["args"] = vars(args)
     text = json.dumps(result, indent=2)
     if args.out:
-        with open(args.out, "w") as f:
-            f.write(text)
+        atomic_write_text(args.out, text)
     else:
         print(text)
     return 0 if "error" not in result else 3

@@ -92,6 +92,7 @@ from experiments.bench_oom import is_oom, oom_message  # noqa: E402 -- needs ROO
 from rmjax.fileio import atomic_write_bytes, atomic_write_text  # noqa: E402
 HERE = os.path.join(ROOT, "experiments")
 PATHS = ("score", "train", "train_lora", "sim", "scaling", "prefs", "latency")
+RESERVE_S = 45.0  # seconds of --budget kept for each job still to come (a peer, the next path)
 
 # Vendor figures (dense, no sparsity). fp32 = non-tensor-core FMA throughput.
 PEAKS = {
@@ -531,7 +532,8 @@ def probe_device_inline() -> dict:
 def probe_device() -> dict:
     """What jax.devices() finds, asked in a subprocess, so that this process holds no GPU memory."""
     code = "import json; from experiments.bench_suite import probe_device_inline as p; print(json.dumps(p()))"
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    # A bounded wait: a hung driver would otherwise hold the call past its limit with nothing packed.
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=180)
     if proc.returncode:
         raise RuntimeError("cannot query jax.devices(): " + proc.stderr[-500:])
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -905,8 +907,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="bench_suite_out", help="output folder (bench.json, bench.md, raw/, logs/)")
     p.add_argument("--timeout", type=float, default=None, help="seconds allowed to each benchmark subprocess")
     p.add_argument("--budget", type=float, default=None,
-                   help="seconds for the whole call: each subprocess gets at most what is left (minus 15 s to "
-                        "write the table), later ones are recorded as skipped")
+                   help="seconds for the whole call: each subprocess gets at most what is left, less 15 s to "
+                        "write the table and 45 s for each benchmark still to come; one that would get less "
+                        "than 45 s is recorded as skipped")
     p.add_argument("--task", default="put_carrot_on_plate", help="sim scene")
     p.add_argument("--byte-prompt", action="store_true", help="time the byte tokenizer's prompt lengths")
     p.add_argument("--attention", default="einsum", choices=("einsum", "xla", "cudnn"),
@@ -971,25 +974,35 @@ def main(argv=None) -> int:
         device = {"platform": "unknown", "device_kind": str(e)[:200]}
     peak = PEAKS[args.peak] if args.peak else device_peak(device)
     sz = sizes(args.quick, args.groups)
-    if bench.get("quick", args.quick) != args.quick or bench.get("device", device) != device:
-        bench["paths"] = {}  # never one table of two sizes or two machines
+    if bench["paths"] and (bench.get("quick", args.quick) != args.quick or bench.get("device", device) != device):
+        # Never one table of two sizes or two machines; the other machine's table is kept aside.
+        kept = os.path.join(args.out, f"bench.{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}.json")
+        os.replace(bench_path, kept)
+        print(f"[suite] {bench_path} was measured on {bench.get('device')} (quick={bench.get('quick')}), this run "
+              f"on {device} (quick={args.quick}): moved it to {kept}; this table starts empty", file=sys.stderr)
+        bench["paths"] = {}
     bench.update(device=device, peak=peak, quick=args.quick, sizes=sz, args=vars(args),
                  host=f"{platform.machine()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}",
                  date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
 
     deadline = time.perf_counter() + args.budget if args.budget else None
     tick = (lambda: pack(args.out, args.pack)) if args.pack else None  # while a job runs, only its log grows
+    # Under --budget every job still to come keeps RESERVE_S back from the ones before it, so a
+    # slow first benchmark cannot leave its peer (or the next path) nothing; a job with less than
+    # that left is skipped rather than started to be killed.
+    later = sum(len(jobs(path, args, sz, raw)) for path in only)
     for path in only:
-        entry = {"jobs": {}}
+        entry = {"jobs": {}, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
         bench["paths"][path] = entry  # saved after every job: rows come when the path is done
         t0 = time.perf_counter()
         try:
             for name, cmd in jobs(path, args, sz, raw):
+                later -= 1
                 timeout = args.timeout
                 if deadline is not None:
-                    left = deadline - time.perf_counter() - 15
+                    left = deadline - time.perf_counter() - 15 - RESERVE_S * later
                     timeout = left if timeout is None else min(timeout, left)
-                    if timeout <= 0:
+                    if timeout < RESERVE_S:
                         entry["jobs"][name] = {"command": " ".join(cmd), "error": "skipped: --budget spent"}
                         continue
                 entry["jobs"][name] = run_job(name, cmd, args.out, timeout, tick=tick)

@@ -29,6 +29,7 @@ import numpy as np
 import optax
 from flax import nnx
 
+from rmjax.fileio import atomic_write_text
 from rmjax.losses import grouped_margin_bradley_terry, margin_bradley_terry
 from rmjax.models.lora import trainable_filter
 from rmjax.models.verifier import build_verifier, count_params, prompt_builder, verifier_preset
@@ -221,7 +222,10 @@ def time_gemms(shapes: dict, dtype=jnp.bfloat16, repeats: int = 20) -> dict:
     mm = jax.jit(lambda a, b: jnp.matmul(a, b, preferred_element_type=jnp.float32).astype(dtype))
     per, total = {}, 0.0
     for (m, kk, n), count in sorted(shapes.items()):
-        a, b = jnp.ones((m, kk), dtype), jnp.ones((kk, n), dtype)
+        # Random operands: a Hopper multiplies constant data faster (fewer bits toggle), which
+        # would make this floor, and the MFU it allows, look better than the model's own inputs.
+        ka, kb = jax.random.split(jax.random.key(m * 7919 + kk * 31 + n))
+        a, b = jax.random.normal(ka, (m, kk), dtype), jax.random.normal(kb, (kk, n), dtype)
         jax.block_until_ready(mm(a, b))
         t0 = time.perf_counter()
         for _ in range(repeats):
@@ -321,6 +325,8 @@ def time_attention(cfg, calls: list[dict], impls, repeats: int = 10) -> dict:
         except Exception as e:  # noqa: BLE001 -- a refused implementation is a result, not a crash
             res = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}
         out[impl] = res
+        # Logged as each finishes: a driver crash in the next (cuDNN) still leaves these in the log.
+        print(f"attention alone, {impl}: {json.dumps(res)}", file=sys.stderr, flush=True)
     return out
 
 
@@ -383,8 +389,9 @@ def main(argv=None) -> int:
                 row = _timed_row(args, cfg, preset, mode, (images, prompt, tokens, nrmse))
             rows.append(row)
             print(json.dumps(row), file=sys.stderr)
-            with open(args.out, "w") as f:  # after every row: a later out-of-memory keeps what ran
-                json.dump({"args": vars(args), "devices": [str(d) for d in jax.devices()], "rows": rows}, f, indent=2)
+            # After every row (a later out-of-memory keeps what ran), never half-written.
+            atomic_write_text(args.out, json.dumps({"args": vars(args), "devices": [str(d) for d in jax.devices()],
+                                                    "rows": rows}, indent=2))
     if args.compile_only:
         print("| preset | mode | params | trace + lower (s) | compile (s) | XLA's peak memory estimate (GB) |")
         print("| --- | --- | --- | --- | --- | --- |")

@@ -11,5 +11,11 @@ cd "$(dirname "$0")/.." || exit 1
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site1 .whl/*.whl || {
     echo "device_call: installing .whl/ failed (run 'make gpu-wheels' here and carry .whl)" >&2; exit 2; }
 export PYTHONPATH="/tmp/site1:$PWD" PYTHONUNBUFFERED=1
+# JAX takes 75% of the card unless told otherwise: the 7B training rows need more (about 61 GB
+# predicted for the grouped LoRA step), and one process at a time holds the GPU. jaxlib refuses
+# this name beside its older one, so a caller's own setting of either stands.
+if [ -z "${XLA_PYTHON_CLIENT_MEM_FRACTION:-}" ] && [ -z "${XLA_CLIENT_MEM_FRACTION:-}" ]; then
+    export XLA_CLIENT_MEM_FRACTION=0.95
+fi
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader || true
 exec python3 experiments/bench_suite.py "$@" --pack "${OUT:-/tmp}/suite.tgz"

@@ -283,3 +283,41 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch):
     assert jnp.isfinite(grouped["loss"]) and grouped["step_s"] > 0 and grouped["comparisons"] == 2 * 28
     assert grouped["compile_s"] > 0
     assert grouped["gemm"] and grouped["gemm_separate"] and grouped["trainable"] < grouped["params"]
+
+
+def test_suite_budget_keeps_time_for_the_jobs_to_come_and_a_new_machine_keeps_the_old_table(tmp_path, monkeypatch):
+    """Under --budget each job's time limit leaves RESERVE_S (45 s) for every job still to come:
+    the first of four in a 300 s call gets 300 - 15 - 3 x 45 = 150 s. When it overruns (killed
+    20 s late, at 170 s), the second would get 300 - 170 - 15 - 90 = 25 s, less than 45: recorded
+    as skipped, not started; the third gets 300 - 170 - 15 - 45 = 70 s, the last the rest. A
+    bench.json measured on another device is moved aside under a dated name, never emptied in place."""
+    import json
+
+    from experiments import bench_suite
+
+    assert bench_suite.RESERVE_S == 45
+    clock = [0.0]
+    monkeypatch.setattr(bench_suite.time, "perf_counter", lambda: clock[0])
+    monkeypatch.setattr(bench_suite, "probe_device", lambda: {"platform": "gpu", "device_kind": "card B"})
+    monkeypatch.setattr(bench_suite, "jobs", lambda path, *a: [(f"{path}_{i}", ["true"]) for i in range(2)])
+    limits, spend = {}, {"score_0": 170.0, "score_1": 10.0, "train_0": 10.0, "train_1": 0.0}
+
+    def run_job(name, cmd, out, timeout, tick=None):
+        limits[name] = timeout
+        clock[0] += spend[name]
+        return {"rc": 0, "seconds": spend[name]}
+
+    monkeypatch.setattr(bench_suite, "run_job", run_job)
+    monkeypatch.setitem(bench_suite.ROWS, "score", lambda jobs, peak: [])
+    monkeypatch.setitem(bench_suite.ROWS, "train", lambda jobs, peak: [])
+    out = tmp_path / "suite"
+    out.mkdir()
+    old = {"device": {"platform": "gpu", "device_kind": "card A"}, "quick": False, "paths": {"sim": {"rows": [1]}}}
+    (out / "bench.json").write_text(json.dumps(old))
+    assert bench_suite.main(["--out", str(out), "--only", "score,train", "--budget", "300"]) == 0
+    assert limits == {"score_0": 150, "train_0": 70, "train_1": 300 - 180 - 15}
+    bench = json.loads((out / "bench.json").read_text())
+    assert set(bench["paths"]) == {"score", "train"} and bench["device"]["device_kind"] == "card B"
+    assert bench["paths"]["score"]["jobs"]["score_1"]["error"] == "skipped: --budget spent"
+    kept = [p for p in out.iterdir() if p.name.startswith("bench.") and p.name not in ("bench.json", "bench.md")]
+    assert len(kept) == 1 and json.loads(kept[0].read_text()) == old
