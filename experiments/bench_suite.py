@@ -17,9 +17,10 @@ with --only; each call merges its paths into DIR/bench.json (bring DIR back betw
     python experiments/bench_suite.py --out experiments/results/suite_h100 --only train_lora --budget 560
     python experiments/bench_suite.py --out experiments/results/suite_h100 --only sim,prefs,scaling,latency --budget 560
 
-Re-make the table from stored results (e.g. after changing a floor), running nothing:
+Re-make the table from stored results (e.g. after changing a floor), running nothing; the jobs of
+the --only paths that a call cut off at its hard time limit left only in DIR/raw are taken in too:
 
-    python experiments/bench_suite.py --out DIR --rebuild [--peak h100]
+    python experiments/bench_suite.py --out DIR --rebuild [--peak h100] [--only PATHS]
 
 Writes DIR/bench.json (every path's measured figures, floors, ratios, targets, peers, errors and the
 raw output of each benchmark under `raw`) and DIR/bench.md (the table). DIR/raw/*.json are the
@@ -74,6 +75,7 @@ checkpoint's tokenizer gives); `--byte-prompt` times the built-in byte tokenizer
 from __future__ import annotations
 
 import argparse
+import calendar
 import dataclasses
 import io
 import json
@@ -578,6 +580,32 @@ def jobs(path: str, args, sz: dict, raw: str) -> list[tuple[str, list[str]]]:
     return [(path, me + ["--worker", path])]
 
 
+def recover_cut_off(bench: dict, args, raw: str) -> None:
+    """Jobs of the `--only` paths that bench.json lacks but raw/NAME.json holds: a call killed at
+    its hard time limit mid-job (the suite saves bench.json after each job; a worker writes its
+    raw file after each row). Taken in, marked as recovered, so `--rebuild` tables what they measured."""
+    sz = bench.get("sizes") or sizes(args.quick, args.groups)
+    # Only files written since the last call began: an older call's leftovers are not this table's.
+    since = calendar.timegm(time.strptime(bench["date"], "%Y-%m-%d %H:%M UTC")) - 60 if "date" in bench else 0
+    for path in [p.strip() for p in args.only.split(",") if p.strip()]:
+        for name, cmd in jobs(path, args, sz, raw):
+            entry = bench["paths"].setdefault(path, {"jobs": {}})
+            file = os.path.join(raw, f"{name}.json")
+            if "result" in entry["jobs"].get(name, {}) or not os.path.exists(file) or os.path.getmtime(file) < since:
+                continue
+            try:
+                with open(file) as f:
+                    result = json.load(f)
+            except (OSError, ValueError) as e:
+                print(f"[suite] {file} cannot be read, left out: {e}", file=sys.stderr)
+                continue
+            entry["jobs"][name] = {"command": " ".join(cmd), "result": result,
+                                   "error": "recovered from raw/ after the call was cut off (partial)"}
+            print(f"[suite] {path}: {name} recovered from {file}", file=sys.stderr)
+        if not bench["paths"][path]["jobs"]:
+            del bench["paths"][path]
+
+
 def run_job(name: str, cmd: list[str], out: str, timeout: float | None, tick=None, every: float = 30.0) -> dict:
     """Run one benchmark; returns {"rc", "seconds", "error"?, "result"?} (the result read back from raw/NAME.json).
 
@@ -931,7 +959,8 @@ def main(argv=None) -> int:
                    help="pack OUT into this .tgz after every benchmark and every 30 s while one runs (written to a "
                         "temporary name, then renamed): a call cut off by its time limit still brings back what ran")
     p.add_argument("--rebuild", action="store_true",
-                   help="run nothing: recompute rows and the table from the results stored in OUT/bench.json")
+                   help="run nothing: recompute rows and the table from the results stored in OUT/bench.json "
+                        "(and the --only paths' jobs a cut-off call left only in OUT/raw)")
     p.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     args.out = os.path.abspath(args.out)
@@ -959,6 +988,7 @@ def main(argv=None) -> int:
     if args.rebuild:
         peak = PEAKS[args.peak] if args.peak else device_peak(bench.get("device", {}))
         bench["peak"] = peak
+        recover_cut_off(bench, args, raw)
         for path, entry in bench["paths"].items():
             try:
                 entry["rows"] = ROWS[path](entry["jobs"], peak)

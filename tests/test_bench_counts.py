@@ -321,3 +321,31 @@ def test_suite_budget_keeps_time_for_the_jobs_to_come_and_a_new_machine_keeps_th
     assert bench["paths"]["score"]["jobs"]["score_1"]["error"] == "skipped: --budget spent"
     kept = [p for p in out.iterdir() if p.name.startswith("bench.") and p.name not in ("bench.json", "bench.md")]
     assert len(kept) == 1 and json.loads(kept[0].read_text()) == old
+
+
+def test_rebuild_takes_in_what_a_cut_off_call_left_only_in_raw(tmp_path, monkeypatch):
+    """A call killed at its hard limit mid-job leaves that job in raw/ but not in bench.json;
+    --rebuild takes it in (marked recovered), and leaves out raw files older than the call."""
+    import json
+    import os
+    import time
+
+    from experiments import bench_suite
+
+    out = tmp_path / "suite"
+    (out / "raw").mkdir(parents=True)
+    started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    bench = {"device": {"platform": "cpu"}, "quick": True, "date": started, "host": "test",
+             "paths": {"score": {"jobs": {"score": {"rc": 0, "result": {"rows": ["s"]}}}}}}
+    (out / "bench.json").write_text(json.dumps(bench))
+    monkeypatch.setattr(bench_suite, "jobs", lambda path, *a: [(path, ["true"])] + [(f"peer_{path}", ["true"])])
+    (out / "raw" / "train.json").write_text(json.dumps({"rows": ["t"], "partial": True}))
+    (out / "raw" / "peer_train.json").write_text(json.dumps({"rows": ["old"]}))
+    os.utime(out / "raw" / "peer_train.json", (time.time() - 3600,) * 2)  # an earlier call's
+    seen = {}
+    monkeypatch.setitem(bench_suite.ROWS, "score", lambda jobs, peak: seen.setdefault("score", jobs) and [])
+    monkeypatch.setitem(bench_suite.ROWS, "train", lambda jobs, peak: seen.setdefault("train", jobs) and [])
+    assert bench_suite.main(["--out", str(out), "--rebuild", "--only", "score,train"]) == 0
+    assert seen["train"]["train"]["result"] == {"rows": ["t"], "partial": True}
+    assert "recovered" in seen["train"]["train"]["error"] and "peer_train" not in seen["train"]
+    assert seen["score"]["score"]["result"] == {"rows": ["s"]}  # what bench.json had, untouched
