@@ -68,6 +68,8 @@ class PrefsConfig:
             if self.sampler == "gaussian":
                 raise ConfigError("the gaussian sampler needs a policy run to fit on; --policy random has none")
             object.__setattr__(self, "sampler", "random")
+        if self.n < 2:
+            raise ConfigError(f"n must be at least 2 (N policy samples are clustered to K >= 2), got {self.n}")
         if self.k < 2:
             raise ConfigError(f"k must be at least 2 (a group needs a pair), got {self.k}")
         if self.k > self.n:

@@ -92,6 +92,9 @@ def load_stats(prefs_dir: str) -> ActionStats:
 def make_loader(cfg: LoaderConfig) -> grain.DataLoader | Iterator[dict]:
     """A grain DataLoader over every complete shard in `cfg.prefs_dir` (with `pad_last`, a plain
     iterator over its padded batches: one pass needs no saved position)."""
+    if not os.path.isdir(cfg.prefs_dir):
+        raise ConfigError(f"preference folder {cfg.prefs_dir!r} does not exist (or is not a folder); make it "
+                          f"with 'rmjax prefs generate'")
     paths = shards.shard_paths(cfg.prefs_dir)
     if not paths:
         raise ConfigError(f"{cfg.prefs_dir!r} holds no complete preference shards")

@@ -153,7 +153,8 @@ def resolve_dataset_dir(data_dir: str) -> str:
     """
     path = os.path.abspath(os.path.expanduser(data_dir))
     if not os.path.isdir(path):
-        raise ConfigError(f"dataset directory {data_dir!r} does not exist")
+        raise ConfigError(f"dataset directory {data_dir!r} " + ("is a file, not a folder" if os.path.exists(path)
+                                                                   else "does not exist"))
     if os.path.isfile(os.path.join(path, "dataset_info.json")):
         return path
     found = sorted(os.path.dirname(p) for pattern in ("*/dataset_info.json", "*/*/dataset_info.json")

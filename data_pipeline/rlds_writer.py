@@ -97,6 +97,19 @@ def _fit_to_spec(episode: dict, features: tfds.features.FeaturesDict) -> dict:
             "episode_metadata": prune(episode["episode_metadata"], features["episode_metadata"])}
 
 
+def check_target(out_dir: str, name: str = "bridge_dataset", version: str = "1.0.0") -> None:
+    """Raises `ConfigError` unless `out_dir` can take a new dataset `name/version`: a dataset already
+    there, or `out_dir` itself a dataset's folder (the reader would then find two), is refused, so a
+    caller can check before minutes of work rather than after."""
+    root = os.path.abspath(out_dir)
+    final = os.path.join(root, name, version)
+    if os.path.exists(final):
+        raise ConfigError(f"{final} already exists; choose another output folder or remove it first")
+    for below in (root, *(os.path.join(root, d) for d in (os.listdir(root) if os.path.isdir(root) else ()))):
+        if os.path.isfile(os.path.join(below, "dataset_info.json")):
+            raise ConfigError(f"{out_dir!r} already holds a dataset ({below}); give a new or empty output folder")
+
+
 def write_rlds(out_dir: str, splits: Mapping[str, Iterable[dict]], features: tfds.features.FeaturesDict | None = None,
                name: str = "bridge_dataset", version: str = "1.0.0", overwrite: bool = False) -> str:
     """Write `splits` (split name -> episodes from `make_episode`) to `out_dir/name/version`.
@@ -107,8 +120,8 @@ def write_rlds(out_dir: str, splits: Mapping[str, Iterable[dict]], features: tfd
     """
     features = features or bridge_features()
     final = os.path.join(os.path.abspath(out_dir), name, version)
-    if os.path.exists(final) and not overwrite:
-        raise ConfigError(f"{final} already exists; pass overwrite=True or choose another output folder")
+    if not overwrite:
+        check_target(out_dir, name, version)
     os.makedirs(os.path.dirname(final), exist_ok=True)
     tmp_root = tempfile.mkdtemp(dir=os.path.dirname(final), prefix=f".{version}.tmp-")
     try:

@@ -1,13 +1,14 @@
 """The `rmjax` command line. Each command is a thin layer over library code in the other packages.
 
-Bad input (a `rmjax.errors.UserError`) prints one line, `rmjax: error: ...`, on stderr and exits
-with code 2; stdout carries only the command's result (JSON where a program would read it).
+Bad input (a `rmjax.errors.UserError`, or an `OSError` on a path given: read-only, a file where a
+folder belongs) prints one line, `rmjax: error: ...`, on stderr and exits with code 2; stdout carries only the command's result (JSON where a program would read it).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from rmjax.errors import EXIT_USER_ERROR, UserError
@@ -68,6 +69,14 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except UserError as e:
         print(f"rmjax: error: {e}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except BrokenPipeError:  # `rmjax ... | head`: the reader left; say nothing more
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+    except OSError as e:  # a path the user gave that cannot be read or written: read-only, a file, missing
+        where = " -> ".join(str(f) for f in (e.filename, e.filename2) if f)
+        print(f"rmjax: error: {e.strerror or e}{': ' + where if where else ''} (check the paths given and their "
+              f"permissions)", file=sys.stderr)
         return EXIT_USER_ERROR
 
 

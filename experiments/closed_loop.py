@@ -67,7 +67,7 @@ class EvalConfig:
                               f"(got {self.temperature})")
         unknown = [t for t in self.tasks if t not in TASKS]
         if unknown:
-            raise ConfigError(f"unknown tasks {unknown}; choose from {sorted(TASKS)} or all")
+            raise ConfigError(f"unknown tasks {unknown}; choose from {sorted(TASKS)}")
         bad = [s for s in self.selectors if s not in SELECTORS]
         if bad:
             raise ConfigError(f"unknown selectors {bad}; available: {', '.join(SELECTORS)}")
@@ -127,7 +127,7 @@ def verifier_scorer(run_dir: str, stats, instruction: str):
     resolved = read_run_config(run_dir)
     model_cfg = VerifierConfig.from_dict(resolved["model"])
     train_cfg = config_lib.from_dict(TrainConfig, resolved["train"])
-    model = load_trained(verifier_task(model_cfg, train_cfg.seed), train_cfg, run_dir)
+    model, _ = load_trained(verifier_task(model_cfg, train_cfg.seed), train_cfg, run_dir)
     vocab = model_cfg.vocab_size
     one = prompt_builder(model_cfg.tokenizer, vocab)([instruction])
     graphdef, state = nnx.split(model)

@@ -61,7 +61,7 @@ def register(groups) -> None:
     tr.add_argument("--data-dir", required=True,
                     help="tfds dataset folder (…/bridge_dataset/1.0.0 or a folder holding exactly one dataset)")
     tr.add_argument("--out", required=True, help="run directory for config, metrics, loss curve and checkpoints")
-    tr.add_argument("--steps", type=int, default=2000, help="total optimizer steps (a resumed run continues to this)")
+    tr.add_argument("--steps", type=int, default=2000, help="total optimizer steps (the learning-rate schedule depends on it, so a resumed run needs the same value)")
     tr.add_argument("--config", choices=sorted(PRESETS), default="small",
                     help="model preset: tiny (<1M parameters, CPU tests) or small (a few M)")
     tr.add_argument("--batch-size", type=int, default=64, help="tuples per batch")

@@ -204,7 +204,7 @@ class LoadedVerifier:
     label: str
     loss: str  # "bt" (margin Bradley-Terry) or "regression"
     alpha: float
-    steps: int
+    steps: int  # of the checkpoint scored (an older one where the newest cannot be read)
     preset: str | None
     image_size: tuple[int, int]
     token_stats: ActionStats  # the statistics its training set was tokenized with
@@ -251,12 +251,7 @@ def _read_config(run: str) -> dict:
 
     if not os.path.isdir(run):
         raise ConfigError(f"verifier run directory {run!r} does not exist")
-    resolved = read_run_config(run)
-    path = os.path.join(run, "config.json")
-    missing = [k for k in ("model", "train", "loader") if k not in resolved]
-    if missing:
-        raise ConfigError(f"{path} lacks {missing}; is {run!r} a verifier run (not a base policy)?")
-    return resolved
+    return read_run_config(run, needs=("model", "train", "loader"))
 
 
 def load_verifier(run: str, label: str, fallback_stats: ActionStats, fallback_from: str) -> LoadedVerifier:
@@ -293,7 +288,7 @@ def load_verifier(run: str, label: str, fallback_stats: ActionStats, fallback_fr
         token_stats, token_from = fallback_stats, f"{fallback_from} (training statistics at {stats_dir!r} not found)"
         print(f"rmjax: warning: verifier {run}: {stats_dir!r} has no stats.json; tokenizing with {fallback_from}'s",
               file=sys.stderr)
-    model = load_trained(verifier_task(model_cfg, train_cfg.seed), train_cfg, run)
+    model, step = load_trained(verifier_task(model_cfg, train_cfg.seed), train_cfg, run)
     graphdef, state = nnx.split(model)
     builder = prompt_builder(model_cfg.tokenizer, model_cfg.vocab_size)
     suffix, image_index = builder.suffix_ids, builder.image_index
@@ -303,7 +298,7 @@ def load_verifier(run: str, label: str, fallback_stats: ActionStats, fallback_fr
         return _score_jit(graphdef, state, images, prompt, tokens)
 
     return LoadedVerifier(run=run, label=label, loss=train_cfg.loss, alpha=float(train_cfg.alpha),
-                          steps=int(train_cfg.steps), preset=resolved.get("preset"), image_size=(size, size),
+                          steps=int(step), preset=resolved.get("preset"), image_size=(size, size),
                           token_stats=token_stats, token_stats_from=token_from,
                           _score=score, _prompt=builder, vocab_size=model_cfg.vocab_size)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import types
 import typing
 from typing import Any, Sequence
@@ -40,9 +41,12 @@ def _parse(value: str, kind: Any, key: str):
         raise ConfigError(f"--set {key}={value}: expected true or false")
     if kind in (int, float, str):
         try:
-            return kind(value)
+            parsed = kind(value)
         except ValueError:
             raise ConfigError(f"--set {key}={value}: expected {kind.__name__}") from None
+        if kind is float and not math.isfinite(parsed):  # nan passes every `x <= 0` check after it
+            raise ConfigError(f"--set {key}={value}: expected a finite number")
+        return parsed
     if dataclasses.is_dataclass(kind):
         raise ConfigError(f"--set {key}: {key} is a group; set one of its fields, e.g. {key}.<field>=...")
     raise ConfigError(f"--set {key}: fields of type {kind} cannot be set from the command line")

@@ -410,7 +410,7 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
         batches.set_state(loader_state)
     elif init_from:
         # (model, optimizer): the model's leaves from init_from, the fresh optimizer's kept.
-        pretrained = restore_newest(init_from, state)
+        _, pretrained = restore_newest(init_from, state)
         model_leaves = jax.tree.leaves(pretrained[0])
         state = jax.tree.unflatten(jax.tree.structure(state), model_leaves + jax.tree.leaves(state)[len(model_leaves):])
     # Every process trains; only the first writes the logs (a shared run folder would get one copy
@@ -496,17 +496,23 @@ def resolved(train_cfg: TrainConfig, **others) -> dict:
     return out
 
 
-def read_run_config(run_dir: str) -> dict:
-    """RUN/config.json of a run (`rmjax verifier train` or `rmjax convert llava`)."""
+def read_run_config(run_dir: str, needs=("model",)) -> dict:
+    """RUN/config.json of a verifier run (`rmjax verifier train` or `rmjax convert llava`), which
+    must hold the sections `needs` (a base policy's or another folder's does not)."""
     path = os.path.join(run_dir, "config.json")
     if not os.path.exists(path):
         raise ConfigError(f"run {run_dir!r} has no config.json; is it a folder written by 'rmjax verifier train' "
                           f"or 'rmjax convert llava'?")
-    return read_json(path, "restore it or make the run again")
+    resolved = read_json(path, "restore it or make the run again")
+    missing = [k for k in needs if k not in resolved]
+    if missing:
+        raise ConfigError(f"{path} lacks {missing}; is {run_dir!r} a verifier run (from 'rmjax verifier train' or "
+                          f"'rmjax convert llava'), not a base policy or another folder?")
+    return resolved
 
 
 def restore_newest(run_dir: str, abstract_state):
-    """The state of `run_dir`'s newest readable checkpoint, placed like `abstract_state`; nothing is moved."""
+    """(step, state) of `run_dir`'s newest readable checkpoint, placed like `abstract_state`; nothing is moved."""
     folder = os.path.join(os.path.abspath(run_dir), "checkpoints")
     if not os.path.isdir(folder):
         raise ConfigError(f"{run_dir!r} has no checkpoints (train one with 'rmjax verifier train' or convert one "
@@ -516,7 +522,7 @@ def restore_newest(run_dir: str, abstract_state):
         for step in sorted(manager.all_steps(), reverse=True):
             try:
                 restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state)))
-                return restored["state"]
+                return step, restored["state"]
             except Exception as e:  # same policy as `Run.restore_latest`, without moving anything
                 print(f"rmjax: warning: checkpoint {step} in {run_dir} cannot be restored ({type(e).__name__}: "
                       f"{str(e)[:200]}); trying the one before", file=sys.stderr)
@@ -525,12 +531,14 @@ def restore_newest(run_dir: str, abstract_state):
     raise ConfigError(f"{run_dir!r} holds no checkpoint that fits this model (a different config?)")
 
 
-def load_trained(task: Task, cfg: TrainConfig, run_dir: str, devices=None) -> nnx.Module:
-    """The model of `run_dir`'s newest readable checkpoint (written by `fit` with `cfg`), for inference."""
+def load_trained(task: Task, cfg: TrainConfig, run_dir: str, devices=None) -> tuple[nnx.Module, int]:
+    """(model, step) of `run_dir`'s newest readable checkpoint (written by `fit` with `cfg`), for
+    inference; the step is the one restored (an older one where the newest cannot be read)."""
     devices = list(jax.devices() if devices is None else devices)[:1]
     mesh = make_mesh(1, 1, 1, devices=devices)
     # Restored into shape-only targets: the weights are never initialized first (at 7B that would
     # be a second model, and an optimizer, of random numbers).
     graphdef, target, _ = abstract_train_state(task, cfg, mesh)
-    model, _ = nnx.merge(graphdef, restore_newest(run_dir, target))
-    return model
+    step, state = restore_newest(run_dir, target)
+    model, _ = nnx.merge(graphdef, state)
+    return model, step

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+from sim_mjx.mjx_import import mjx
 
 from sim_mjx import scene
 

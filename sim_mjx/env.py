@@ -19,7 +19,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
+from sim_mjx.mjx_import import mjx
 
 from sim_mjx import control, scene
 from sim_mjx import render as render_lib

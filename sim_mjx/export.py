@@ -17,7 +17,7 @@ import jax
 import numpy as np
 
 from rmjax.errors import ConfigError, DataError
-from data_pipeline.rlds_writer import BRIDGE_VIEWS, bridge_features, make_episode, write_rlds
+from data_pipeline.rlds_writer import BRIDGE_VIEWS, bridge_features, check_target, make_episode, write_rlds
 from sim_mjx import expert as expert_lib
 from sim_mjx import tasks as tasks_lib
 from sim_mjx.env import make_env
@@ -74,6 +74,7 @@ def export_demos(tasks: Sequence[str], episodes: int, out: str, image_size: int 
     if episodes < 1 or val_episodes < 0 or image_size < 8 or batch_size < 1:
         raise ConfigError(f"need episodes >= 1, val episodes >= 0, image_size >= 8 and batch_size >= 1, got "
                           f"{episodes}, {val_episodes}, {image_size} and {batch_size}")
+    check_target(out)  # before minutes of simulating, not after
     splits: dict[str, list] = {"train": [], "val": []}
     for i, task in enumerate(tasks):
         # The full batch even when fewer episodes are wanted: one compiled program per batch size, shared

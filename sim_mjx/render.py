@@ -136,7 +136,7 @@ def make_spec(
         if isinstance(model, mujoco.MjModel):
             cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         else:
-            from mujoco import mjx  # deferred: only needed for named cameras of an mjx.Model
+            from sim_mjx.mjx_import import mjx  # deferred: only needed for named cameras of an mjx.Model
             cam = mjx.name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         if cam is None or cam < 0:
             raise ValueError(f"no camera named {camera!r}")

@@ -118,7 +118,7 @@ def _load(run):
         resolved = json.load(f)
     cfg = V.VerifierConfig.from_dict(resolved["model"])
     train_cfg = config_lib.from_dict(TrainConfig, resolved["train"])
-    return load_trained(verifier_task(cfg, train_cfg.seed), train_cfg, run), cfg
+    return load_trained(verifier_task(cfg, train_cfg.seed), train_cfg, run)[0], cfg
 
 
 def _hf_ids(prompt, row, tokens, n_image):
@@ -321,7 +321,7 @@ def _load_with(run, cfg, train_cfg):
     from experiments.verifier_cli import verifier_task
     from rmjax.train import load_trained
 
-    return load_trained(verifier_task(cfg, train_cfg.seed), train_cfg, run), cfg
+    return load_trained(verifier_task(cfg, train_cfg.seed), train_cfg, run)[0], cfg
 
 
 def _capture_convert(hf_dir, out, *extra):
@@ -502,3 +502,30 @@ def test_verifier_train_takes_exactly_one_of_config_and_init(tmp_path, capsys):
     assert main(argv) == 2 and "exactly one of --config" in capsys.readouterr().err
     assert main(argv + ["--config", "tiny", "--init", str(tmp_path)]) == 2
     assert main(argv + ["--init", str(tmp_path / "missing")]) == 2 and "has no config.json" in capsys.readouterr().err
+
+
+def test_verifier_train_refuses_bad_runs_folders_and_values_before_writing(tmp_path, capsys):
+    """`--init` of a folder that is not a verifier run (a base policy's config), a missing --prefs
+    folder and a non-finite --set value are exit 2 naming what, and --run is not created."""
+    run = tmp_path / "r"
+    policy = tmp_path / "policy"
+    policy.mkdir()
+    (policy / "config.json").write_text('{"policy": {}, "train": {}, "data": {}}')
+    argv = ["verifier", "train", "--prefs", str(tmp_path / "no_prefs"), "--run", str(run)]
+    assert main(argv + ["--init", str(policy)]) == 2 and "a verifier run" in capsys.readouterr().err
+    assert main(argv + ["--config", "tiny"]) == 2 and "does not exist" in capsys.readouterr().err
+    assert main(argv + ["--config", "tiny", "--set", "optim.lr=nan"]) == 2
+    assert "optim.lr=nan: expected a finite number" in capsys.readouterr().err
+    assert not run.exists()
+
+
+def test_an_os_error_on_a_path_given_is_exit_2_naming_it(tmp_path, capsys, monkeypatch):
+    """A path the user gave that cannot be written (here a folder asked for under a plain file)
+    is one `rmjax: error:` line naming it, exit 2, not a traceback."""
+    from experiments import verifier_cli
+
+    (tmp_path / "f").write_text("x")
+    monkeypatch.setattr(verifier_cli, "_cmd_train", lambda args: os.makedirs(os.path.join(args.run, "sub")))
+    assert main(["verifier", "train", "--config", "tiny", "--prefs", "p", "--run", str(tmp_path / "f")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("rmjax: error: Not a directory") and str(tmp_path / "f") in err[0]

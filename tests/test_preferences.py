@@ -466,3 +466,16 @@ def test_resume_on_another_device_count_is_refused(tmp_path):
     shards.save_manifest(mpath, manifest)
     with pytest.raises(ConfigError, match=f"generated on {used + 1} local devices"):
         generate(cfg, out, 0, _random)
+
+
+def test_rlds_writer_refuses_a_folder_that_holds_a_dataset_before_any_work(tmp_path):
+    """A second dataset into the same folder, or into a dataset's own folder (a reader would then
+    find two), is refused by `check_target`, which `sim demos` calls before simulating."""
+    from data_pipeline.rlds_writer import check_target
+
+    version = _small_dataset(str(tmp_path / "d"))
+    with pytest.raises(ConfigError, match="already exists"):
+        check_target(str(tmp_path / "d"))
+    with pytest.raises(ConfigError, match="already holds a dataset"):
+        check_target(os.path.dirname(version))  # d/bridge_dataset: its 1.0.0 holds dataset_info.json
+    check_target(str(tmp_path / "new"))  # a new folder is fine
