@@ -1,7 +1,8 @@
 """The `rmjax` command line. Each command is a thin layer over library code in the other packages.
 
 Bad input (a `rmjax.errors.UserError`, or an `OSError` on a path given: read-only, a file where a
-folder belongs) prints one line, `rmjax: error: ...`, on stderr and exits with code 2; stdout carries only the command's result (JSON where a program would read it).
+folder belongs) prints one line, `rmjax: error: ...`, on stderr and exits with code 2; stdout
+carries only the command's result (JSON where a program would read it).
 """
 
 from __future__ import annotations
