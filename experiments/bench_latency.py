@@ -70,8 +70,8 @@ from flax import nnx
 
 from experiments.bench_oom import is_oom, oom_message
 from rmjax import actions
-from rmjax.fileio import atomic_write_text
 from rmjax.actions import BRIDGE_V2_STATS, ActionStats
+from rmjax.fileio import atomic_write_text
 from rmjax.instructions import encode_instructions
 from rmjax.models import policy as policy_lib
 from rmjax.models.verifier import (DTYPES, abstract_verifier, build_verifier, count_params, prompt_builder,

@@ -580,16 +580,16 @@ def jobs(path: str, args, sz: dict, raw: str) -> list[tuple[str, list[str]]]:
     return [(path, me + ["--worker", path])]
 
 
-def recover_cut_off(bench: dict, args, raw: str) -> None:
-    """Jobs of the `--only` paths that bench.json lacks but raw/NAME.json holds: a call killed at
+def recover_cut_off(bench: dict, args, only: list[str], raw: str) -> None:
+    """Jobs of the `only` paths that bench.json lacks but raw/NAME.json holds: a call killed at
     its hard time limit mid-job (the suite saves bench.json after each job; a worker writes its
     raw file after each row). Taken in, marked as recovered, so `--rebuild` tables what they measured."""
     sz = bench.get("sizes") or sizes(args.quick, args.groups)
     # Only files written since the last call began: an older call's leftovers are not this table's.
     since = calendar.timegm(time.strptime(bench["date"], "%Y-%m-%d %H:%M UTC")) - 60 if "date" in bench else 0
-    for path in [p.strip() for p in args.only.split(",") if p.strip()]:
+    for path in only:
+        entry = bench["paths"].setdefault(path, {"jobs": {}})
         for name, cmd in jobs(path, args, sz, raw):
-            entry = bench["paths"].setdefault(path, {"jobs": {}})
             file = os.path.join(raw, f"{name}.json")
             if "result" in entry["jobs"].get(name, {}) or not os.path.exists(file) or os.path.getmtime(file) < since:
                 continue
@@ -602,7 +602,7 @@ def recover_cut_off(bench: dict, args, raw: str) -> None:
             entry["jobs"][name] = {"command": " ".join(cmd), "result": result,
                                    "error": "recovered from raw/ after the call was cut off (partial)"}
             print(f"[suite] {path}: {name} recovered from {file}", file=sys.stderr)
-        if not bench["paths"][path]["jobs"]:
+        if not entry["jobs"]:
             del bench["paths"][path]
 
 
@@ -988,7 +988,7 @@ def main(argv=None) -> int:
     if args.rebuild:
         peak = PEAKS[args.peak] if args.peak else device_peak(bench.get("device", {}))
         bench["peak"] = peak
-        recover_cut_off(bench, args, raw)
+        recover_cut_off(bench, args, only, raw)
         for path, entry in bench["paths"].items():
             try:
                 entry["rows"] = ROWS[path](entry["jobs"], peak)
@@ -1020,13 +1020,14 @@ def main(argv=None) -> int:
     # Under --budget every job still to come keeps RESERVE_S back from the ones before it, so a
     # slow first benchmark cannot leave its peer (or the next path) nothing; a job with less than
     # that left is skipped rather than started to be killed.
-    later = sum(len(jobs(path, args, sz, raw)) for path in only)
+    plan = {path: jobs(path, args, sz, raw) for path in only}
+    later = sum(map(len, plan.values()))
     for path in only:
         entry = {"jobs": {}, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
         bench["paths"][path] = entry  # saved after every job: rows come when the path is done
         t0 = time.perf_counter()
         try:
-            for name, cmd in jobs(path, args, sz, raw):
+            for name, cmd in plan[path]:
                 later -= 1
                 timeout = args.timeout
                 if deadline is not None:

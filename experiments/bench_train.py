@@ -224,7 +224,7 @@ def time_gemms(shapes: dict, dtype=jnp.bfloat16, repeats: int = 20) -> dict:
     for (m, kk, n), count in sorted(shapes.items()):
         # Random operands: a Hopper multiplies constant data faster (fewer bits toggle), which
         # would make this floor, and the MFU it allows, look better than the model's own inputs.
-        ka, kb = jax.random.split(jax.random.key(m * 7919 + kk * 31 + n))
+        ka, kb = jax.random.split(jax.random.key(0))
         a, b = jax.random.normal(ka, (m, kk), dtype), jax.random.normal(kb, (kk, n), dtype)
         jax.block_until_ready(mm(a, b))
         t0 = time.perf_counter()
