@@ -748,8 +748,13 @@ def rows_train(jobs_out, peak) -> list[dict]:
             # The measured floor: the step's Linear matmuls alone, at the rate this card reaches on
             # their shapes (attention, norms, the update and everything else come on top of it).
             gm = r["gemm"]
+            # Timed apart, the step can come out faster than its loss + gradients alone (noise, or
+            # XLA fusing the update into the backward pass): no update time is claimed then.
+            update = step - r["grad_s"]
+            update = (f"+ update {_seconds(update)}" if update > 0 else
+                      f"the whole step {_seconds(-update)} faster than that (no update time to attribute)")
             note += (f"; where the time goes: loss {_seconds(r['forward_s'])}, + gradients {_seconds(r['grad_s'])}, "
-                     f"+ update {_seconds(step - r['grad_s'])}; its Linear matmuls alone take {_seconds(gm['seconds'])} "
+                     f"{update}; its Linear matmuls alone take {_seconds(gm['seconds'])} "
                      f"({_si(gm['flops'] / gm['seconds'], 'FLOP/s')}), so MFU can be at most "
                      f"{100 * w['flops'] / gm['seconds'] / peak['bf16']:.0f}% with these shapes on this card"
                      if peak else "")

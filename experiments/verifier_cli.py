@@ -75,9 +75,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
                                 vocab_size=model_cfg.vocab_size, shuffle=False, num_epochs=1,
                                 drop_remainder=False, pad_last=True, stats_dir=loader.prefs_dir)
                    if args.eval_prefs else None)
-    for checked in (loader, eval_loader):  # a missing or incomplete folder is refused before RUN is written
-        if checked is not None:
-            make_loader(checked)
+    for flag, checked in (("--prefs", loader), ("--eval-prefs", eval_loader)):
+        if checked is not None:  # a missing or incomplete folder is refused before RUN is written
+            try:
+                make_loader(checked)
+            except ConfigError as e:
+                raise ConfigError(f"{flag}: {e}") from None
     task = verifier_task(model_cfg, cfg.seed)
     last = fit(task, cfg, args.run, resolved(cfg, model=model_cfg, loader=loader, eval_loader=eval_loader,
                                               preset=args.config, init_from=os.path.abspath(args.init) if args.init else None,

@@ -13,7 +13,9 @@ def brief(error: BaseException) -> str:
     """`Type: first line of the message` (at most 200 characters of it), for a one-line report of a
     library's exception; an empty message gives just the type's name and the colon."""
     lines = str(error).splitlines()
-    return f"{type(error).__name__}: {lines[0][:200] if lines else ''}"
+    # orbax's read errors end in a pointer to TensorStore's own report, which prints as a bound method.
+    first = lines[0].split(" See full TensorStore details")[0] if lines else ""
+    return f"{type(error).__name__}: {first[:200]}"
 
 
 class UserError(Exception):

@@ -524,8 +524,8 @@ def restore_newest(run_dir: str, abstract_state):
                 restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state)))
                 return step, restored["state"]
             except Exception as e:  # same policy as `Run.restore_latest`, without moving anything
-                print(f"rmjax: warning: checkpoint {step} in {run_dir} cannot be restored ({type(e).__name__}: "
-                      f"{str(e)[:200]}); trying the one before", file=sys.stderr)
+                print(f"rmjax: warning: checkpoint {step} in {run_dir} cannot be restored ({brief(e)}); "
+                      f"trying the one before", file=sys.stderr)
     finally:
         manager.close()
     raise ConfigError(f"{run_dir!r} holds no checkpoint that fits this model (a different config?)")

@@ -1,6 +1,8 @@
 """Shared test set-up. Sharding tests need 8 simulated CPU devices; that must be set before jax loads."""
 
+import atexit
 import os
+import shutil
 import tempfile
 
 # LLVM at -O0: the suite's programs are tiny and run in milliseconds, but compiling them is most of
@@ -12,8 +14,11 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")
 # One fresh persistent compilation cache per test session, shared with the CLI subprocesses some tests
-# start: MJX programs compile for minutes on a CPU, and the same ones recur across tests.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="rmjax-jax-cache-"))
+# start: MJX programs compile for minutes on a CPU, and the same ones recur across tests. The process
+# that made it removes it at exit (up to 20 MB a run, which piled up in /tmp); xdist workers inherit it.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="rmjax-jax-cache-")
+    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 
 import pytest  # noqa: E402
 

@@ -283,6 +283,13 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch):
     assert jnp.isfinite(grouped["loss"]) and grouped["step_s"] > 0 and grouped["comparisons"] == 2 * 28
     assert grouped["compile_s"] > 0
     assert grouped["gemm"] and grouped["gemm_separate"] and grouped["trainable"] < grouped["params"]
+    # The table's attribution: a step timed faster than its loss + gradients claims no update time.
+    table = lambda: bench_suite.rows_train({"train_lora": {"result": {"rows": rows}}},  # noqa: E731
+                                           bench_suite.PEAKS["h100"])[0]["note"]
+    grouped["step_s"] = grouped["grad_s"] + 2e-3
+    assert "+ update 2.00 ms" in table()
+    grouped["step_s"] = grouped["grad_s"] - 1e-3
+    assert "the whole step 1.00 ms faster than that (no update time" in table() and "update -" not in table()
 
 
 def test_suite_budget_keeps_time_for_the_jobs_to_come_and_a_new_machine_keeps_the_old_table(tmp_path, monkeypatch):

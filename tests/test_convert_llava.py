@@ -505,17 +505,24 @@ def test_verifier_train_takes_exactly_one_of_config_and_init(tmp_path, capsys):
 
 
 def test_verifier_train_refuses_bad_runs_folders_and_values_before_writing(tmp_path, capsys):
-    """`--init` of a folder that is not a verifier run (a base policy's config), a missing --prefs
-    folder and a non-finite --set value are exit 2 naming what, and --run is not created."""
+    """`--init` of a folder that is not a verifier run (a base policy's config), a missing --prefs or
+    --eval-prefs folder (the message names the flag) and a non-finite --set value are exit 2 naming
+    what, and --run is not created."""
     run = tmp_path / "r"
     policy = tmp_path / "policy"
     policy.mkdir()
     (policy / "config.json").write_text('{"policy": {}, "train": {}, "data": {}}')
     argv = ["verifier", "train", "--prefs", str(tmp_path / "no_prefs"), "--run", str(run)]
     assert main(argv + ["--init", str(policy)]) == 2 and "a verifier run" in capsys.readouterr().err
-    assert main(argv + ["--config", "tiny"]) == 2 and "does not exist" in capsys.readouterr().err
+    assert main(argv + ["--config", "tiny"]) == 2 and "--prefs: preference folder" in capsys.readouterr().err
     assert main(argv + ["--config", "tiny", "--set", "optim.lr=nan"]) == 2
     assert "optim.lr=nan: expected a finite number" in capsys.readouterr().err
+    from test_verifier_report import make_prefs
+
+    good = make_prefs(str(tmp_path / "prefs"), groups=2)
+    assert main(["verifier", "train", "--prefs", good, "--eval-prefs", str(tmp_path / "no_eval"), "--run", str(run),
+                 "--config", "tiny"]) == 2
+    assert "--eval-prefs: preference folder" in capsys.readouterr().err
     assert not run.exists()
 
 

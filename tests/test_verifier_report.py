@@ -235,6 +235,26 @@ def test_report_verifier_end_to_end(fixture_dirs, capsys):
         assert text in md, text
 
 
+def test_report_scores_the_step_before_an_unreadable_newest_one(fixture_dirs, capsys):
+    d = fixture_dirs
+    run = str(d["root"] / "v_damaged")
+    shutil.copytree(d["verifier"], run)
+    # A step 4 whose array data is cut short (its metadata intact): orbax fails only when reading.
+    shutil.copytree(os.path.join(run, "checkpoints", "2"), os.path.join(run, "checkpoints", "4"))
+    data = os.path.join(run, "checkpoints", "4", "state", "ocdbt.process_0", "d")
+    for name in os.listdir(data):
+        os.truncate(os.path.join(data, name), 7)
+    out = str(d["root"] / "out_damaged")
+    rc = cli.main(["report", "verifier", "--prefs", d["heldout"], "--verifier", run, "--policy", d["policy"],
+                   "--out", out, "--max-k", "2", "--bootstrap", "10", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 0
+    warnings = [x for x in err.splitlines() if "cannot be restored" in x]
+    assert len(warnings) == 1 and "checkpoint 4" in warnings[0] and "bound method" not in warnings[0], err
+    with open(os.path.join(out, "report.json")) as f:
+        assert [v["steps"] for v in json.load(f)["verifiers"]] == [2]
+
+
 def test_report_help_explains_every_flag(capsys):
     with pytest.raises(SystemExit) as e:
         cli.main(["report", "verifier", "--help"])
