@@ -222,7 +222,8 @@ def plot(metrics: dict, path: str) -> None:
 
 
 def start(policy_run: str, verifier_run: str | None, out: str, cfg) -> tuple:
-    """Load the policy, check the verifier against it (before any compile), save the resolved config.
+    """Load the policy, check the verifier against it (before any compile), make `out`; the resolved
+    config is written last, beside the results it describes, by the caller.
 
     Returns (policy, make_score) with make_score(instruction) -> score_fn, or None without a verifier.
     """
@@ -233,7 +234,6 @@ def start(policy_run: str, verifier_run: str | None, out: str, cfg) -> tuple:
         check_verifier_fits(verifier_run, policy)
     make_score = (lambda instruction: verifier_scorer(verifier_run, policy.stats, instruction)) if verifier_run else None
     os.makedirs(out, exist_ok=True)
-    atomic_write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
     return policy, make_score
 
 
@@ -252,6 +252,7 @@ def evaluate(cfg: EvalConfig, out: str) -> dict:
                          f"[{lo:.3f}, {hi:.3f}] |")
     lines += ["", "![success](success.png)", ""] + verdict_lines(metrics)
     atomic_write_text(os.path.join(out, "report.md"), "\n".join(lines) + "\n")
+    atomic_write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
     return metrics
 
 

@@ -255,7 +255,6 @@ def main_sweep(cfg: SweepConfig, out: str, make_sampler, image_size_of, progress
     from data_pipeline.stats import load_or_compute_stats
 
     os.makedirs(out, exist_ok=True)
-    atomic_write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
     reader = ReaderConfig(data_dir=cfg.data_dir, split=cfg.split, seed=cfg.seed, process_index=0, process_count=1)
     stats = load_or_compute_stats(dataclasses.replace(reader, split=cfg.stats_split), out)
     picked = select_tuples(iter_episodes(reader), cfg.tuples, cfg.seed)
@@ -268,4 +267,7 @@ def main_sweep(cfg: SweepConfig, out: str, make_sampler, image_size_of, progress
     atomic_write_json(os.path.join(out, "scaling.json"), payload)
     plot(results, os.path.join(out, "scaling.png"))
     atomic_write_text(os.path.join(out, "report.md"), report(results, dataclasses.replace(cfg, tuples=len(tuples))))
+    # Last, with the results it describes: a failed or cut-off rerun into an old folder leaves the old
+    # config beside the old results, not a new one beside them.
+    atomic_write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
     return payload

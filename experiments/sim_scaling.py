@@ -115,4 +115,5 @@ def sweep(cfg: SimSweepConfig, out: str) -> dict:
     atomic_write_json(os.path.join(out, "sim_scaling.json"), payload)
     plot(payload, os.path.join(out, "sim_scaling.png"))
     atomic_write_text(os.path.join(out, "report.md"), report(payload, cfg))
+    atomic_write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
     return payload

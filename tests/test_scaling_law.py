@@ -67,6 +67,11 @@ def test_sweep_command_writes_json_plot_and_report(bridge_debug_dir, tmp_path, c
     assert r["fit"]["b"] < 0 and r["fit"]["b_ci"][0] <= r["fit"]["b"] <= r["fit"]["b_ci"][1]
     assert (out / "scaling.png").stat().st_size > 10_000 and "b (95% CI)" in (out / "report.md").read_text()
     assert json.loads(capsys.readouterr().out)["curves"]["random"]["b"] == pytest.approx(r["fit"]["b"])
+    assert json.loads((out / "config.json").read_text())["samplers"] == ["random"]
+    # A rerun into the same folder that fails leaves the config beside the results it describes.
+    (tmp_path / "no_checkpoints").mkdir()
+    assert cli.main([a if a != "random" else "policy" for a in args] + ["--policy", str(tmp_path / "no_checkpoints")]) == 2
+    assert json.loads((out / "config.json").read_text())["samplers"] == ["random"]
 
 
 def test_policy_samplers_need_a_policy(bridge_debug_dir, tmp_path, capsys):
