@@ -26,6 +26,7 @@ import collections
 import dataclasses
 import glob
 import os
+import re
 from typing import Any, Iterator
 
 import numpy as np
@@ -356,7 +357,7 @@ def iter_episodes(cfg: ReaderConfig, skips: SkipCounter | None = None,
             except tf.errors.OpError as e:  # a damaged or missing file: nothing after it can be read
                 after = "the start of the slice" if ep_index is None else f"episode {int(ep_index)}"
                 raise DataError(f"cannot read the records after {after} ({type(e).__name__}: "
-                                f"{e.message.splitlines()[0][:200]}); re-download or re-export the dataset",
+                                f"{_op_message(e)}); re-download or re-export the dataset",
                                 source=source, split=cfg.split) from None
             yield ep_index, steps
 
@@ -395,3 +396,11 @@ def whole_split(cfg: ReaderConfig) -> ReaderConfig:
     """The same reader over the whole split in file order: for statistics and summaries, which
     every process must compute over the same data, not over its own slice."""
     return dataclasses.replace(cfg, shuffle=False, process_index=0, process_count=1)
+
+
+def _op_message(error) -> str:
+    """A TensorFlow op error's first line without the graph-function name and op tag it is wrapped
+    in (`{{function_node ...}} corrupted record at 12 [Op:IteratorGetNext] name: `)."""
+    line = error.message.splitlines()[0] if error.message else ""
+    line = re.sub(r"\{\{function_node [^}]*\}\}\s*", "", line)
+    return re.sub(r"\s*\[Op:[^\]]*\].*$", "", line)[:200]

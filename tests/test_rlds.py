@@ -304,6 +304,7 @@ def test_truncated_file_is_a_clear_error(tmp_path, capsys):
         assert cli.main(["data", "inspect", path, "--on-bad", on_bad, "--no-progress"]) == 2
         err = capsys.readouterr().err
         assert "cannot read the records after episode 1" in err and "DataLossError" in err, err
+        assert "function_node" not in err and "[Op:" not in err, err  # TensorFlow's graph wrapping, dropped
 
 
 @pytest.mark.parametrize("kw, match", [({"on_bad": "ignore"}, "on_bad"), ({"image_size": (0, 8)}, "image_size"),
