@@ -175,9 +175,7 @@ def _check_checkpoint_fits(run: str, model_cfg) -> None:
     """Compare the newest checkpoint's parameter shapes with the model its config builds, so a
     mismatch (another vocabulary, image size, width) names the parameter instead of failing deep
     inside orbax."""
-    import orbax.checkpoint as ocp
-
-    from rmjax.checkpoint import check_shapes
+    from rmjax.checkpoint import check_shapes, item_metadata_tree
     from rmjax.models.verifier import abstract_verifier
 
     folder = os.path.join(run, "checkpoints")
@@ -186,10 +184,9 @@ def _check_checkpoint_fits(run: str, model_cfg) -> None:
         raise ConfigError(f"verifier run {run!r} has no checkpoints (train one with 'rmjax verifier train')")
     item = os.path.join(folder, str(steps[-1]), "state")
     try:
-        meta = ocp.StandardCheckpointer().metadata(item).item_metadata
+        tree = item_metadata_tree(item)
     except Exception:  # unreadable metadata: leave it to load_trained, which falls back to older steps
         return
-    tree = meta.tree if hasattr(meta, "tree") else meta
     saved = _tree_shapes(tree.get("0", {}) if isinstance(tree, dict) else {})
     wanted = _tree_shapes(nnx.state(abstract_verifier(model_cfg)).to_pure_dict())
     if saved:

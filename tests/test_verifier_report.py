@@ -235,15 +235,22 @@ def test_report_verifier_end_to_end(fixture_dirs, capsys):
         assert text in md, text
 
 
+def _damaged_newest(d) -> str:
+    """A copy of the fixture verifier with a step 4 whose array data is cut short (its metadata
+    intact), so orbax fails only while reading the arrays."""
+    run = str(d["root"] / "v_damaged")
+    if not os.path.exists(run):
+        shutil.copytree(d["verifier"], run)
+        shutil.copytree(os.path.join(run, "checkpoints", "2"), os.path.join(run, "checkpoints", "4"))
+        data = os.path.join(run, "checkpoints", "4", "state", "ocdbt.process_0", "d")
+        for name in os.listdir(data):
+            os.truncate(os.path.join(data, name), 7)
+    return run
+
+
 def test_report_scores_the_step_before_an_unreadable_newest_one(fixture_dirs, capsys):
     d = fixture_dirs
-    run = str(d["root"] / "v_damaged")
-    shutil.copytree(d["verifier"], run)
-    # A step 4 whose array data is cut short (its metadata intact): orbax fails only when reading.
-    shutil.copytree(os.path.join(run, "checkpoints", "2"), os.path.join(run, "checkpoints", "4"))
-    data = os.path.join(run, "checkpoints", "4", "state", "ocdbt.process_0", "d")
-    for name in os.listdir(data):
-        os.truncate(os.path.join(data, name), 7)
+    run = _damaged_newest(d)
     out = str(d["root"] / "out_damaged")
     rc = cli.main(["report", "verifier", "--prefs", d["heldout"], "--verifier", run, "--policy", d["policy"],
                    "--out", out, "--max-k", "2", "--bootstrap", "10", "--no-progress"])
@@ -253,6 +260,36 @@ def test_report_scores_the_step_before_an_unreadable_newest_one(fixture_dirs, ca
     assert len(warnings) == 1 and "checkpoint 4" in warnings[0] and "bound method" not in warnings[0], err
     with open(os.path.join(out, "report.json")) as f:
         assert [v["steps"] for v in json.load(f)["verifiers"]] == [2]
+
+
+LOAD_THRICE = """
+import sys
+from experiments.verifier_cli import verifier_task
+from rmjax import config as config_lib
+from rmjax.models.verifier import VerifierConfig
+from rmjax.train import TrainConfig, load_trained, read_run_config
+cfg = read_run_config(sys.argv[1])
+for _ in range(3):
+    print(load_trained(verifier_task(VerifierConfig.from_dict(cfg["model"]), 0),
+                       config_lib.from_dict(TrainConfig, cfg["train"]), sys.argv[1])[1])
+"""
+
+
+def test_an_unreadable_checkpoint_leaves_one_warning_not_orbaxs_abandoned_reads(fixture_dirs):
+    """orbax's reads abandoned by the failed restore once printed thousands of lines of tracebacks
+    (closed event loop, unretrieved tasks, collected coroutines) around the one-line warning; three
+    loads in one process made them come every time."""
+    import subprocess
+    import sys
+
+    run = _damaged_newest(fixture_dirs)
+    proc = subprocess.run([sys.executable, "-c", LOAD_THRICE, run], capture_output=True, text=True, timeout=300,
+                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert proc.returncode == 0 and proc.stdout.split() == ["2", "2", "2"], proc.stderr[-3000:]
+    assert proc.stderr.count("cannot be restored") == 3
+    for noise in ("Event loop is closed", "never retrieved", "never awaited", "Exception ignored"):
+        assert noise not in proc.stderr, proc.stderr[:3000]
+    assert len(proc.stderr.splitlines()) < 20, proc.stderr[:3000]
 
 
 def test_report_help_explains_every_flag(capsys):
