@@ -12,6 +12,7 @@ import json
 import os
 import sys
 
+from experiments.help_format import HelpFormatter
 from rmjax.errors import EXIT_USER_ERROR, UserError
 
 
@@ -38,7 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     data_cmds = data.add_subparsers(dest="cmd", metavar="SUBCOMMAND", required=True)
     inspect = data_cmds.add_parser(
         "inspect", help="validate a split and print its summary as JSON",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
         description=(
             "Validate every episode of a split against the Bridge RLDS schema and print one JSON "
             "object on stdout: episodes, steps, distinct instructions, image keys and shape, action "

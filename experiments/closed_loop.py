@@ -4,8 +4,8 @@
         --envs 64 --seed S --out OUT
 
 writes `OUT/metrics.json` (per task and selector: episodes, successes, success rate with a 95%
-Wilson interval, mean steps), `OUT/report.md` with a table and `OUT/success.png`, and the resolved
-`OUT/config.json`.
+Wilson interval, and `steps`, the horizon every episode ran), `OUT/report.md` with a table and
+`OUT/success.png`, and last the resolved `OUT/config.json`.
 """
 
 from __future__ import annotations

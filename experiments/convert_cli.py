@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 
+from experiments.help_format import HelpFormatter
 from rmjax.errors import ConfigError
 
 
@@ -33,7 +34,7 @@ def register(groups) -> None:
                           description="Import pretrained checkpoints as rmjax verifier runs.")
     cmds = g.add_subparsers(dest="cmd", metavar="SUBCOMMAND", required=True)
     p = cmds.add_parser(
-        "llava", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "llava", formatter_class=HelpFormatter,
         help="a LLaVA-1.5 HF checkpoint (+ PEFT LoRA adapter, reward head) -> a verifier run",
         description=(
             "Convert a LLaVA-1.5 Hugging Face checkpoint (config.json + model.safetensors or a sharded "

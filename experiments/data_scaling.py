@@ -34,6 +34,7 @@ import sys
 import numpy as np
 
 from data_pipeline import shards
+from experiments.help_format import HelpFormatter
 from experiments.provenance import provenance, provenance_markdown
 from experiments.scaling_law import save_figure, style_axes
 from rmjax.errors import EXIT_USER_ERROR, ConfigError, DataError, UserError
@@ -326,7 +327,7 @@ def _ints(text: str) -> tuple[int, ...]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m experiments.data_scaling", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        prog="python -m experiments.data_scaling", formatter_class=HelpFormatter,
         description="Train one verifier per comparison budget on nested subsets of --prefs, measure held-out "
                     "pairwise accuracy (and optionally closed-loop success) and plot both against the number "
                     "of comparisons. Rerunning the same command resumes.")

@@ -28,10 +28,10 @@ from rmjax.fileio import atomic_write_json, atomic_write_text, read_json_lines
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEBUG_SET = os.path.normpath(os.path.join(HERE, "..", "..", "shared", "data", "bridge_debug", "bridge_dataset", "1.0.0"))
 # Every selector of `rmjax eval sim` costs a compile and a closed loop per task on a CPU; the demo keeps
-# the baseline, RoboMonkey and the bound the simulator gives. README.md has the run with all of them.
+# the baseline, RoboMonkey and the bound the simulator gives. BENCHMARKS.md has the run with all of them.
 SELECTORS = "greedy,robomonkey,sim-oracle"
 # Two of the four tasks (a flat target and a stack): each task is a compile per selector on a CPU, and
-# the demo's ten minutes do not hold four. README.md has the run on all four.
+# the demo's ten minutes do not hold four. BENCHMARKS.md has the run on all four.
 EVAL_TASKS = "put_carrot_on_plate,stack_green_block_on_yellow_block"
 
 

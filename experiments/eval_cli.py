@@ -6,6 +6,8 @@ import argparse
 import json
 import os
 
+from experiments.help_format import HelpFormatter
+
 
 def _cmd_sim(args: argparse.Namespace) -> int:
     from experiments.closed_loop import EvalConfig, evaluate
@@ -48,15 +50,17 @@ def register(groups) -> None:
     ev = groups.add_parser("eval", help="closed-loop evaluation", description="Closed-loop evaluation in sim_mjx.")
     cmds = ev.add_subparsers(dest="cmd", metavar="SUBCOMMAND", required=True)
     sim = cmds.add_parser(
-        "sim", formatter_class=argparse.ArgumentDefaultsHelpFormatter, help="success rate of each selector",
+        "sim", formatter_class=HelpFormatter, help="success rate of each selector",
         description=("Run every selector on the same seeded initial states, all envs in parallel, for the "
                      "episode's horizon; success by SIMPLER's rule at the end. sim-oracle tries each of RoboMonkey's K̂ "
                      "candidates in a copy of the env for --lookahead steps and acts on the one that got furthest "
-                     "(gripper-to-object plus object-to-goal distance, success bonus). Writes OUT/metrics.json (95%% Wilson "
+                     "(gripper-to-object plus object-to-goal distance, success bonus). Writes OUT/metrics.json (95% Wilson "
                      "intervals), OUT/report.md, OUT/success.png and OUT/config.json."))
     sim.add_argument("--task", required=True, help="task name, comma-separated task names, or all")
     add_closed_loop_args(sim)
     sim.add_argument("--selectors", default="greedy,robomonkey", help=f"comma-separated, from {', '.join(SELECTORS)}")
-    sim.add_argument("--k-candidates", type=int, default=16, help="K̂: candidates scored per step")
+    sim.add_argument("--k-candidates", type=int, default=16,
+                     help="K̂: candidates per step (RoboMonkey's, sample-verify's and sim-oracle's; also the policy "
+                          "samples majority and random choose from)")
     sim.add_argument("--out", required=True, help="output folder")
     sim.set_defaults(func=_cmd_sim)

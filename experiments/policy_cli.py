@@ -7,9 +7,10 @@ import json
 import os
 import sys
 
+from experiments.help_format import HelpFormatter
 from rmjax.models.policy import PRESETS
 
-_HELP = argparse.ArgumentDefaultsHelpFormatter
+_HELP = HelpFormatter
 
 
 def _cmd_policy_train(args: argparse.Namespace) -> int:

@@ -6,6 +6,9 @@ import argparse
 import json
 import sys
 
+from experiments.help_format import HelpFormatter
+
+
 def _cmd_prefs_generate(args: argparse.Namespace) -> int:
     from data_pipeline.generate import PrefsConfig, generate
 
@@ -47,7 +50,7 @@ def register(groups) -> None:
                                           "to K, labelled by NRMSE to the expert action.")
     cmds = prefs.add_subparsers(dest="cmd", metavar="SUBCOMMAND", required=True)
     gen = cmds.add_parser(
-        "generate", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "generate", formatter_class=HelpFormatter,
         help="write preference shards (resumable: rerun the same command after an interruption)",
         description=(
             "For every (s, a*, I) tuple of a split: draw N actions from the sampler, cluster them to K "

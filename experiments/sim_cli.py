@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from experiments.help_format import HelpFormatter
+
 
 def _cmd_demos(args: argparse.Namespace) -> int:
     from sim_mjx.export import export_demos
@@ -25,7 +27,7 @@ def register(groups) -> None:
                             description="Vectorized MuJoCo MJX tasks modeled on SIMPLER's WidowX tasks.")
     cmds = sim.add_subparsers(dest="cmd", metavar="SUBCOMMAND", required=True)
     demos = cmds.add_parser(
-        "demos", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "demos", formatter_class=HelpFormatter,
         help="write scripted-expert demos as a Bridge-format RLDS dataset",
         description=(
             "Run each task's scripted expert on a batch of seeded envs and write the successful episodes "

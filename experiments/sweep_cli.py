@@ -1,4 +1,4 @@
-"""`rmjax sweep scaling`: inference-time scaling laws."""
+"""`rmjax sweep scaling` and `rmjax sweep sim`: inference-time scaling laws, offline and closed loop."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import os
 import sys
 
 from experiments.eval_cli import add_closed_loop_args
+from experiments.help_format import HelpFormatter
 from rmjax.errors import ConfigError
 
 def _cmd_sweep_scaling(args: argparse.Namespace) -> int:
@@ -53,11 +54,11 @@ def register(groups) -> None:
     sweep = groups.add_parser("sweep", help="scaling-law sweeps", description="Scaling-law sweeps with power-law fits.")
     cmds = sweep.add_subparsers(dest="cmd", metavar="SUBCOMMAND", required=True)
     sc = cmds.add_parser(
-        "scaling", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "scaling", formatter_class=HelpFormatter,
         help="oracle best-of-k action error vs samples k, with power-law fits",
         description=(
             "For each tuple and sampler draw up to --max-samples actions; report the oracle best-of-k NRMSE on "
-            "k = 1, 2, 4, ..., max (nested prefixes of one sample set: monotone curves) with 95%% bootstrap "
+            "k = 1, 2, 4, ..., max (nested prefixes of one sample set: monotone curves) with 95% bootstrap "
             "intervals over tuples, and fit log e = log a + b log k. Writes OUT/scaling.json, scaling.png, "
             "report.md and config.json."))
     sc.add_argument("--data-dir", required=True, help="Bridge-format RLDS dataset folder")
@@ -82,11 +83,11 @@ def register(groups) -> None:
     sc.set_defaults(func=_cmd_sweep_scaling)
 
     sim = cmds.add_parser(
-        "sim", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "sim", formatter_class=HelpFormatter,
         help="closed-loop success vs candidates K̂ in sim_mjx, with a power-law fit of the failure rate",
         description=(
             "For each K̂ in --k, run the selector closed loop on the same seeded initial states (all envs at once) "
-            "and record the success rate with a 95%% Wilson interval; fit log f = log a + b log K̂ to the failure "
+            "and record the success rate with a 95% Wilson interval; fit log f = log a + b log K̂ to the failure "
             "rate f over the K̂ where f > 0. Writes OUT/sim_scaling.json, sim_scaling.png, report.md, config.json."))
     sim.add_argument("--task", required=True, help="sim_mjx task name")
     add_closed_loop_args(sim)

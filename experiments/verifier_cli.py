@@ -7,6 +7,7 @@ import json
 import os
 import sys
 
+from experiments.help_format import HelpFormatter
 from rmjax import config as config_lib
 from rmjax.errors import ConfigError
 
@@ -46,6 +47,11 @@ def verifier_task(model_cfg, seed: int):
                 prepare=prepare, trainable=trainable_filter(model_cfg.lora))
 
 
+INIT_HINT = ("; --init restores every parameter, adapters included, into the model that its config and the --set "
+             "model.* overrides build, so the overrides must keep its shapes (LoRA adapters are added when "
+             "converting: 'rmjax convert llava ... --lora-rank R')")
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     import jax
 
@@ -81,6 +87,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 make_loader(checked)
             except ConfigError as e:
                 raise ConfigError(f"{flag}: {e}") from None
+    if args.init:  # refused here, before RUN is written, rather than by fit's restore
+        from flax import nnx
+
+        from rmjax.models.verifier import abstract_verifier
+        from rmjax.train import check_checkpoint_fits
+
+        check_checkpoint_fits(args.init, nnx.state(abstract_verifier(model_cfg)).to_pure_dict(),
+                              f"--init run {args.init!r}", INIT_HINT)
     task = verifier_task(model_cfg, cfg.seed)
     last = fit(task, cfg, args.run, resolved(cfg, model=model_cfg, loader=loader, eval_loader=eval_loader,
                                               preset=args.config, init_from=os.path.abspath(args.init) if args.init else None,
@@ -99,7 +113,7 @@ def register(groups) -> None:
                                              "scalar head, trained on grouped comparisons.")
     cmds = verifier.add_subparsers(dest="cmd", metavar="SUBCOMMAND", required=True)
     tr = cmds.add_parser(
-        "train", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "train", formatter_class=HelpFormatter,
         help="train on preference shards (resumable: rerun the same command)",
         description=(
             "Train with the grouped margin Bradley-Terry loss on the groups of --prefs, on a (data, fsdp, tensor) "

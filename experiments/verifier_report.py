@@ -160,37 +160,14 @@ def _pad(x: np.ndarray, batch: int) -> np.ndarray:
 # Verifiers
 
 
-def _strip_value(path: str) -> str:
-    """nnx stores each Variable's array under a trailing "value" key; compare paths without it."""
-    return path[: -len("/value")] if path.endswith("/value") else path
-
-
-def _tree_shapes(tree) -> dict[str, tuple]:
-    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
-    key = lambda p: "/".join(str(getattr(e, "key", getattr(e, "name", getattr(e, "idx", e)))) for e in p)
-    return {_strip_value(key(p)): tuple(leaf.shape) for p, leaf in leaves if hasattr(leaf, "shape")}
-
-
 def _check_checkpoint_fits(run: str, model_cfg) -> None:
     """Compare the newest checkpoint's parameter shapes with the model its config builds, so a
     mismatch (another vocabulary, image size, width) names the parameter instead of failing deep
     inside orbax."""
-    from rmjax.checkpoint import check_shapes, item_metadata_tree
     from rmjax.models.verifier import abstract_verifier
+    from rmjax.train import check_checkpoint_fits
 
-    folder = os.path.join(run, "checkpoints")
-    steps = sorted(int(s) for s in os.listdir(folder) if s.isdigit()) if os.path.isdir(folder) else []
-    if not steps:
-        raise ConfigError(f"verifier run {run!r} has no checkpoints (train one with 'rmjax verifier train')")
-    item = os.path.join(folder, str(steps[-1]), "state")
-    try:
-        tree = item_metadata_tree(item)
-    except Exception:  # unreadable metadata: leave it to load_trained, which falls back to older steps
-        return
-    saved = _tree_shapes(tree.get("0", {}) if isinstance(tree, dict) else {})
-    wanted = _tree_shapes(nnx.state(abstract_verifier(model_cfg)).to_pure_dict())
-    if saved:
-        check_shapes("model", saved, wanted, f"{item} (verifier run {run!r})")
+    check_checkpoint_fits(run, nnx.state(abstract_verifier(model_cfg)).to_pure_dict(), f"verifier run {run!r}")
 
 
 @dataclasses.dataclass

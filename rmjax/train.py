@@ -6,8 +6,9 @@ One pure step function, jitted with explicit in/out shardings and donated state:
 
 on a `(data, fsdp, tensor)` mesh (`rmjax.sharding`), with parameters placed by their logical axes.
 Around it, `fit` keeps a run directory that survives anything: the resolved config is checked on
-every start (a different one is an error), orbax checkpoints hold the model, optimizer, step and
-the loader's iterator state, so a re-run after `kill -9` resumes at the exact next batch and
+every start (a different one is an error), orbax checkpoints hold the model, optimizer and step,
+and each process's loader position is saved beside them (`loader_states/`), so a re-run after
+`kill -9` resumes at the exact next batch and
 reaches the same parameters; SIGTERM saves and exits cleanly (every process at one agreed step
 under jax.distributed); a non-finite loss stops the run before anything is saved from it; a
 checkpoint that cannot be restored is reported and the one before it is used. Metrics go to
@@ -36,7 +37,7 @@ from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from rmjax import config as config_lib
-from rmjax.checkpoint import checkpoint_manager
+from rmjax.checkpoint import check_shapes, checkpoint_manager, item_metadata_tree
 from rmjax.errors import ConfigError, UserError, brief
 from rmjax.fileio import (append_json_line, atomic_write_bytes, atomic_write_text, read_json, require_folder,
                           truncate_json_lines)
@@ -494,6 +495,38 @@ def resolved(train_cfg: TrainConfig, **others) -> dict:
     out = {"train": config_lib.to_dict(train_cfg)}
     out.update({k: (config_lib.to_dict(v) if dataclasses.is_dataclass(v) else v) for k, v in others.items()})
     return out
+
+
+def _model_shapes(tree) -> dict[str, tuple]:
+    """`{"decoder/layers/0/attn/q/kernel": shape}` of a model tree: a pure dict of arrays or shape
+    structs, or orbax's metadata of a saved nnx state, whose Variables keep each array under a
+    trailing "value" key (dropped here, so the two compare)."""
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    key = lambda p: "/".join(str(getattr(e, "key", getattr(e, "name", getattr(e, "idx", e)))) for e in p)  # noqa: E731
+    return {key(p).removesuffix("/value"): tuple(leaf.shape) for p, leaf in leaves if hasattr(leaf, "shape")}
+
+
+def check_checkpoint_fits(run_dir: str, model: dict, what: str, hint: str = "") -> None:
+    """Refuse, naming the first parameter that differs, a run whose newest checkpoint's model
+    (orbax's metadata only: no array is read) has other shapes or parameters than `model` (a pure
+    dict of arrays or shape structs). Metadata that cannot be read is left to `restore_newest`,
+    which falls back to older checkpoints."""
+    folder = os.path.join(run_dir, "checkpoints")
+    steps = sorted(int(s) for s in os.listdir(folder) if s.isdigit()) if os.path.isdir(folder) else []
+    if not steps:
+        raise ConfigError(f"{what} has no checkpoints (train one with 'rmjax verifier train' or convert one "
+                          f"with 'rmjax convert llava')")
+    item = os.path.join(folder, str(steps[-1]), "state")
+    try:
+        tree = item_metadata_tree(item)
+    except Exception:  # orbax raises many types for damaged files
+        return
+    saved = _model_shapes(tree.get("0", {}) if isinstance(tree, dict) else {})
+    if saved:
+        try:
+            check_shapes("model", saved, _model_shapes(model), f"{item} ({what})")
+        except ConfigError as e:
+            raise ConfigError(f"{e}{hint}") from None
 
 
 def read_run_config(run_dir: str, needs=("model",)) -> dict:

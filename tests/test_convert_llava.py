@@ -261,7 +261,7 @@ def test_fresh_lora_computes_the_base_function(hf, tmp_path):
 # The run: scorer, continued training, train flags
 
 
-def test_verifier_scorer_and_continued_training(hf, tmp_path):
+def test_verifier_scorer_and_continued_training(hf, tmp_path, capsys):
     from experiments.closed_loop import verifier_scorer
     from experiments.verifier_cli import verifier_task
     from rmjax.train import TrainConfig, fit, resolved
@@ -315,6 +315,15 @@ def test_verifier_scorer_and_continued_training(hf, tmp_path):
     np.testing.assert_array_equal(np.asarray(trained.decoder.layers[0].attn.q.base.kernel[...]),
                                   np.asarray(model.decoder.layers[0].attn.q.base.kernel[...]))
     assert not np.array_equal(np.asarray(trained.head.kernel[...]), np.asarray(model.head.kernel[...]))
+
+    # Another adapter rank cannot be restored: refused, naming an adapter, before the new run is written.
+    from test_verifier_report import make_prefs
+
+    prefs, refused = make_prefs(str(tmp_path / "prefs"), groups=2), tmp_path / "rank8"
+    assert main(["verifier", "train", "--init", run, "--prefs", prefs, "--run", str(refused),
+                 "--set", "model.lora.rank=8"]) == 2
+    err = capsys.readouterr().err
+    assert "lora_a" in err and "--lora-rank R" in err and not refused.exists(), err
 
 
 def _load_with(run, cfg, train_cfg):
