@@ -153,7 +153,8 @@ def index(out: str, cfg: DemoConfig, times: dict, numbers: dict, commands: list[
     for name, argv in commands:
         link = f"[{links[name]}]({links[name]})" if name in links else f"`{name}/`"
         lines.append(f"| {name} | {times.get(name, 'skipped')} | {link} | `rmjax {' '.join(argv)}` |")
-    lines += ["", "Plots: ![loss](policy/loss.png) ![scaling](scaling/scaling.png) ![success](eval/success.png)", "",
+    lines += ["", "Plots: ![loss](policy/loss.png) ![scaling](scaling/scaling.png) ![selection](report/selection.png) "
+              "![success](eval/success.png)", "",
               "## How this was produced", "", f"Demo config: `{json.dumps(dataclasses.asdict(cfg))}`", "",
               provenance_markdown(provenance())]
     return "\n".join(lines) + "\n"
