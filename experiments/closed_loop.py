@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from experiments.provenance import provenance, provenance_markdown
 from rmjax import actions
 from rmjax.errors import ConfigError
 from rmjax.fileio import atomic_write_figure, atomic_write_json, atomic_write_text
@@ -251,7 +252,8 @@ def evaluate(cfg: EvalConfig, out: str) -> dict:
             lines.append(f"| {task} | {name} | {m['successes']}/{m['episodes']} | {m['success_rate']:.3f} | "
                          f"[{lo:.3f}, {hi:.3f}] |")
     lines += ["", "![success](success.png)", ""] + verdict_lines(metrics)
-    atomic_write_text(os.path.join(out, "report.md"), "\n".join(lines) + "\n")
+    lines += ["", provenance_markdown(provenance(dataclasses.asdict(cfg)))]
+    atomic_write_text(os.path.join(out, "report.md"), "\n".join(lines))
     atomic_write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
     return metrics
 

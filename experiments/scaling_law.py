@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from experiments.provenance import provenance, provenance_markdown
 from rmjax import actions
 from rmjax.actions import ActionStats
 from rmjax.errors import ConfigError
@@ -266,7 +267,8 @@ def main_sweep(cfg: SweepConfig, out: str, make_sampler, image_size_of, progress
     payload = {"tuples": len(tuples), "max_samples": cfg.max_samples, "samplers": results}
     atomic_write_json(os.path.join(out, "scaling.json"), payload)
     plot(results, os.path.join(out, "scaling.png"))
-    atomic_write_text(os.path.join(out, "report.md"), report(results, dataclasses.replace(cfg, tuples=len(tuples))))
+    atomic_write_text(os.path.join(out, "report.md"), report(results, dataclasses.replace(cfg, tuples=len(tuples)))
+                      + "\n" + provenance_markdown(provenance(dataclasses.asdict(cfg))))
     # Last, with the results it describes: a failed or cut-off rerun into an old folder leaves the old
     # config beside the old results, not a new one beside them.
     atomic_write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))

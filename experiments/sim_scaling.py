@@ -17,6 +17,7 @@ import os
 import numpy as np
 
 from experiments.closed_loop import EvalConfig, run_task, start
+from experiments.provenance import provenance, provenance_markdown
 from experiments.scaling_law import fit_power_law, save_figure, style_axes
 from rmjax.errors import ConfigError
 from rmjax.fileio import atomic_write_json, atomic_write_text
@@ -114,6 +115,7 @@ def sweep(cfg: SimSweepConfig, out: str) -> dict:
                "fit": fit_failure(ks, 1.0 - rate)}
     atomic_write_json(os.path.join(out, "sim_scaling.json"), payload)
     plot(payload, os.path.join(out, "sim_scaling.png"))
-    atomic_write_text(os.path.join(out, "report.md"), report(payload, cfg))
+    atomic_write_text(os.path.join(out, "report.md"),
+                      report(payload, cfg) + "\n" + provenance_markdown(provenance(dataclasses.asdict(cfg))))
     atomic_write_json(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
     return payload

@@ -1,12 +1,13 @@
-"""Closed-loop evaluation pieces that need no simulation: intervals and up-front config checks."""
-
-import pytest
+"""Closed-loop evaluation pieces that need no simulation: intervals, up-front config checks, and what
+the commands write (the closed loop stubbed)."""
 
 import dataclasses
 import json
+import os
 import types
 
 import numpy as np
+import pytest
 
 from experiments import cli
 from experiments.closed_loop import EvalConfig, check_verifier_fits, wilson
@@ -102,3 +103,49 @@ def test_verdict_against_greedy_needs_separated_intervals():
 def test_oracle_gripper_mode_is_checked():
     with pytest.raises(ConfigError, match="--oracle-grippers must be vote or both"):
         EvalConfig(tasks=("put_carrot_on_plate",), policy="P", selectors=("sim-oracle",), oracle_grippers="maybe")
+
+
+def test_eval_and_sim_sweep_write_results_then_config_with_provenance(tmp_path, monkeypatch):
+    """What `rmjax eval sim` and `rmjax sweep sim` write, with the closed loop itself stubbed (an MJX
+    compile is minutes here): metrics or the sweep's JSON, the plot, a report ending with how it was
+    produced, and config.json last. A failing run leaves an old folder's config as it was."""
+    from experiments import closed_loop, sim_scaling
+
+    def fake_task(task, cfg, policy, make_score):
+        k = {"greedy": 1, "robomonkey": 3}
+        return {name: {"episodes": cfg.envs, "successes": k[name] + cfg.num_candidates // 8,
+                       "success_rate": (k[name] + cfg.num_candidates // 8) / cfg.envs,
+                       "wilson_95": wilson(k[name], cfg.envs), "steps": 5} for name in cfg.selectors}
+
+    def fake_start(policy, verifier, out, cfg):
+        os.makedirs(out, exist_ok=True)
+        return None, None  # (policy, make_score): only fake_task sees them
+
+    monkeypatch.setattr(closed_loop, "start", fake_start)
+    monkeypatch.setattr(closed_loop, "run_task", fake_task)
+    monkeypatch.setattr(sim_scaling, "start", fake_start)
+    monkeypatch.setattr(sim_scaling, "run_task", fake_task)
+    out = tmp_path / "eval"
+    cfg = EvalConfig(tasks=("put_carrot_on_plate",), policy="P", verifier="V", selectors=("greedy", "robomonkey"),
+                     envs=8)
+    metrics = closed_loop.evaluate(cfg, str(out))
+    assert json.loads((out / "metrics.json").read_text()) == json.loads(json.dumps(metrics))
+    md = (out / "report.md").read_text()
+    assert "| put_carrot_on_plate | robomonkey | 5/8 |" in md and "## How this report was produced" in md
+    assert json.loads((out / "config.json").read_text())["envs"] == 8 and (out / "success.png").stat().st_size > 0
+
+    def broken(*a):
+        raise ConfigError("stop")
+
+    monkeypatch.setattr(closed_loop, "run_task", broken)
+    with pytest.raises(ConfigError):
+        closed_loop.evaluate(dataclasses.replace(cfg, envs=16), str(out))
+    assert json.loads((out / "config.json").read_text())["envs"] == 8
+
+    sweep_out = tmp_path / "sweep"
+    payload = sim_scaling.sweep(sim_scaling.SimSweepConfig(task="put_carrot_on_plate", policy="P", verifier="V",
+                                                           selector="robomonkey", ks=(8, 16), envs=8), str(sweep_out))
+    assert payload["successes"] == [4, 5]
+    assert json.loads((sweep_out / "sim_scaling.json").read_text())["k"] == [8, 16]
+    assert "## How this report was produced" in (sweep_out / "report.md").read_text()
+    assert json.loads((sweep_out / "config.json").read_text())["ks"] == [8, 16]

@@ -65,7 +65,9 @@ def test_sweep_command_writes_json_plot_and_report(bridge_debug_dir, tmp_path, c
     assert data["tuples"] == 30 and r["k"] == log_grid(256).tolist()
     assert all(x >= y for x, y in zip(r["nrmse"], r["nrmse"][1:]))  # monotone
     assert r["fit"]["b"] < 0 and r["fit"]["b_ci"][0] <= r["fit"]["b"] <= r["fit"]["b_ci"][1]
-    assert (out / "scaling.png").stat().st_size > 10_000 and "b (95% CI)" in (out / "report.md").read_text()
+    md = (out / "report.md").read_text()
+    assert (out / "scaling.png").stat().st_size > 10_000 and "b (95% CI)" in md
+    assert "## How this report was produced" in md and '"max_samples": 256' in md
     assert json.loads(capsys.readouterr().out)["curves"]["random"]["b"] == pytest.approx(r["fit"]["b"])
     assert json.loads((out / "config.json").read_text())["samplers"] == ["random"]
     # A rerun into the same folder that fails leaves the config beside the results it describes.
