@@ -125,7 +125,9 @@ def register(groups) -> None:
                     help="model preset (random initial weights); or give --init")
     tr.add_argument("--init", metavar="RUN",
                     help="start from the model and weights of RUN's newest checkpoint (a run of 'rmjax convert llava' "
-                         "or an earlier training run): its model config, a fresh optimizer and step count")
+                         "or an earlier training run): its model config, a fresh optimizer and step count; --set "
+                         "model.* may change how it computes (dtype, attention), not its parameters' shapes (LoRA "
+                         "adapters are added when converting)")
     tr.add_argument("--prefs", required=True, help="preference folder from 'rmjax prefs generate'")
     tr.add_argument("--run", required=True, help="run directory (created, or resumed)")
     tr.add_argument("--eval-prefs", help="held-out preference folder for pairwise accuracy")
