@@ -87,11 +87,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 make_loader(checked)
             except ConfigError as e:
                 raise ConfigError(f"{flag}: {e}") from None
-    if args.init:  # refused here, before RUN is written, rather than by fit's restore
+    from rmjax.train import check_checkpoint_fits, checkpoint_steps
+
+    # A new run's --init is refused here, before RUN is written, rather than by fit's restore; a
+    # resumed run restores its own checkpoints and never reads --init's (they may be gone by now).
+    if args.init and not checkpoint_steps(args.run):
         from flax import nnx
 
         from rmjax.models.verifier import abstract_verifier
-        from rmjax.train import check_checkpoint_fits
 
         check_checkpoint_fits(args.init, nnx.state(abstract_verifier(model_cfg)).to_pure_dict(),
                               f"--init run {args.init!r}", INIT_HINT)

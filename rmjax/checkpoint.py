@@ -19,12 +19,8 @@ keep their own items in a `checkpoint_manager`.
 
 from __future__ import annotations
 
-import contextlib
 import functools
-import logging
 import os
-import sys
-import warnings
 from typing import Any, Mapping
 
 import jax
@@ -33,6 +29,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from rmjax.errors import ConfigError, brief
+from rmjax.orbax_quiet import orbax_warnings_off, quiet_abandoned_reads
 
 META = "meta"
 # Orbax saves a replicated jax.Array by splitting it among its replicas, one eager slice op (and its
@@ -49,20 +46,8 @@ def _register_array_handler() -> None:
     registry. Once a process, and without orbax's warning that a default is overridden, which every
     command that touches a checkpoint printed (twice in a report)."""
     handler = ocp.type_handlers.ArrayHandler(min_slice_bytes_for_replica_parallel=MIN_REPLICA_SLICE_BYTES)
-    with _orbax_warnings_off():
+    with orbax_warnings_off():
         ocp.type_handlers.register_type_handler(jax.Array, handler, override=True)
-
-
-@contextlib.contextmanager
-def _orbax_warnings_off():
-    """orbax's warnings (absl's Python logger) off for one call whose warning says nothing wrong."""
-    absl_log = logging.getLogger("absl")
-    level = absl_log.level
-    absl_log.setLevel(logging.ERROR)
-    try:
-        yield
-    finally:
-        absl_log.setLevel(level)
 
 
 def item_metadata_tree(item_folder: str):
@@ -70,52 +55,15 @@ def item_metadata_tree(item_folder: str):
     (`DIR/<step>/<item>`). Read from the folder, as a fresh process's manager knows no handler for
     it yet; orbax then warns that the step's own metadata file is not in the item folder, which is
     where it never is."""
-    with _orbax_warnings_off():
+    with orbax_warnings_off():
         metadata = ocp.StandardCheckpointer().metadata(item_folder).item_metadata
     return metadata.tree if hasattr(metadata, "tree") else metadata
-
-
-def _is_orbax_code(code) -> bool:
-    return f"{os.sep}orbax{os.sep}" in getattr(code, "co_filename", "")
-
-
-class _AbandonedReadFilter(logging.Filter):
-    """asyncio's "Task/Future exception was never retrieved": only orbax runs an event loop in rmjax,
-    and TensorStore's own futures carry no orbax frame to tell them by."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return "exception was never retrieved" not in record.getMessage()
-
-
-@functools.cache
-def _quiet_abandoned_reads() -> None:
-    """When an orbax restore fails, its other reads of that checkpoint are abandoned in flight:
-    their TensorStore callbacks find the event loop closed, their coroutines and futures are
-    collected holding the error, and Python prints each one (7,600 lines for the tiny verifier,
-    burying the one-line warning that the run falls back to an older checkpoint). Some print before
-    the restore has even raised, so this is set up with the first checkpoint manager, not after a
-    failure; a restore that succeeds leaves none of these. Anything else still reaches the hooks it
-    reached before."""
-    previous = sys.unraisablehook
-
-    def hook(unraisable) -> None:
-        exc = unraisable.exc_value
-        abandoned = (isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed"
-                     or _is_orbax_code(getattr(unraisable.object, "cr_code", None)))
-        if not abandoned:
-            previous(unraisable)
-
-    sys.unraisablehook = hook
-    logging.getLogger("asyncio").addFilter(_AbandonedReadFilter())
-    # Raised where the collector happens to run, so not filterable by orbax's module; rmjax itself
-    # has no coroutines.
-    warnings.filterwarnings("ignore", message=r"coroutine '\w+' was never awaited", category=RuntimeWarning)
 
 
 def checkpoint_manager(directory: str, options: ocp.CheckpointManagerOptions | None = None) -> ocp.CheckpointManager:
     """An orbax CheckpointManager over `directory`, saving jax.Arrays with the settings above."""
     _register_array_handler()
-    _quiet_abandoned_reads()
+    quiet_abandoned_reads()
     return ocp.CheckpointManager(directory, options=options)
 
 

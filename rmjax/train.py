@@ -506,27 +506,33 @@ def _model_shapes(tree) -> dict[str, tuple]:
     return {key(p).removesuffix("/value"): tuple(leaf.shape) for p, leaf in leaves if hasattr(leaf, "shape")}
 
 
-def check_checkpoint_fits(run_dir: str, model: dict, what: str, hint: str = "") -> None:
-    """Refuse, naming the first parameter that differs, a run whose newest checkpoint's model
-    (orbax's metadata only: no array is read) has other shapes or parameters than `model` (a pure
-    dict of arrays or shape structs). Metadata that cannot be read is left to `restore_newest`,
-    which falls back to older checkpoints."""
+def checkpoint_steps(run_dir: str) -> list[int]:
+    """The steps under RUN/checkpoints, oldest first (none for a run not started)."""
     folder = os.path.join(run_dir, "checkpoints")
-    steps = sorted(int(s) for s in os.listdir(folder) if s.isdigit()) if os.path.isdir(folder) else []
+    return sorted(int(s) for s in os.listdir(folder) if s.isdigit()) if os.path.isdir(folder) else []
+
+
+def check_checkpoint_fits(run_dir: str, model: dict, what: str, hint: str = "") -> None:
+    """Refuse, naming the first parameter that differs, a run whose newest checkpoint with readable
+    metadata (no array is read; older ones where the newest cannot be read, as `restore_newest`
+    falls back) has other shapes or parameters than `model` (a pure dict of arrays or shape structs)."""
+    steps = checkpoint_steps(run_dir)
     if not steps:
         raise ConfigError(f"{what} has no checkpoints (train one with 'rmjax verifier train' or convert one "
                           f"with 'rmjax convert llava')")
-    item = os.path.join(folder, str(steps[-1]), "state")
-    try:
-        tree = item_metadata_tree(item)
-    except Exception:  # orbax raises many types for damaged files
-        return
-    saved = _model_shapes(tree.get("0", {}) if isinstance(tree, dict) else {})
-    if saved:
+    for step in reversed(steps):
+        item = os.path.join(run_dir, "checkpoints", str(step), "state")
         try:
-            check_shapes("model", saved, _model_shapes(model), f"{item} ({what})")
-        except ConfigError as e:
-            raise ConfigError(f"{e}{hint}") from None
+            tree = item_metadata_tree(item)
+        except Exception:  # orbax raises many types for damaged files
+            continue
+        saved = _model_shapes(tree.get("0", {}) if isinstance(tree, dict) else {})
+        if saved:
+            try:
+                check_shapes("model", saved, _model_shapes(model), f"{item} ({what})")
+            except ConfigError as e:
+                raise ConfigError(f"{e}{hint}") from None
+            return
 
 
 def read_run_config(run_dir: str, needs=("model",)) -> dict:

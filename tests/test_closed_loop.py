@@ -3,7 +3,6 @@ the commands write (the closed loop stubbed)."""
 
 import dataclasses
 import json
-import os
 import types
 
 import numpy as np
@@ -112,26 +111,23 @@ def test_eval_and_sim_sweep_write_results_then_config_with_provenance(tmp_path, 
     from experiments import closed_loop, sim_scaling
 
     def fake_task(task, cfg, policy, make_score):
-        k = {"greedy": 1, "robomonkey": 3}
+        k = {"greedy": 1, "sample": 3, "sim-oracle": 3}
         return {name: {"episodes": cfg.envs, "successes": k[name] + cfg.num_candidates // 8,
                        "success_rate": (k[name] + cfg.num_candidates // 8) / cfg.envs,
                        "wilson_95": wilson(k[name], cfg.envs), "steps": 5} for name in cfg.selectors}
 
-    def fake_start(policy, verifier, out, cfg):
-        os.makedirs(out, exist_ok=True)
-        return None, None  # (policy, make_score): only fake_task sees them
+    import rmjax.policy_io
 
-    monkeypatch.setattr(closed_loop, "start", fake_start)
+    # `start` runs as it is (it once wrote config.json first); only the policy it loads is a stand-in.
+    monkeypatch.setattr(rmjax.policy_io, "load_policy", lambda run: types.SimpleNamespace(stats=BRIDGE_V2_STATS))
     monkeypatch.setattr(closed_loop, "run_task", fake_task)
-    monkeypatch.setattr(sim_scaling, "start", fake_start)
     monkeypatch.setattr(sim_scaling, "run_task", fake_task)
     out = tmp_path / "eval"
-    cfg = EvalConfig(tasks=("put_carrot_on_plate",), policy="P", verifier="V", selectors=("greedy", "robomonkey"),
-                     envs=8)
+    cfg = EvalConfig(tasks=("put_carrot_on_plate",), policy="P", selectors=("greedy", "sample"), envs=8)
     metrics = closed_loop.evaluate(cfg, str(out))
     assert json.loads((out / "metrics.json").read_text()) == json.loads(json.dumps(metrics))
     md = (out / "report.md").read_text()
-    assert "| put_carrot_on_plate | robomonkey | 5/8 |" in md and "## How this report was produced" in md
+    assert "| put_carrot_on_plate | sample | 5/8 |" in md and "## How this report was produced" in md
     assert json.loads((out / "config.json").read_text())["envs"] == 8 and (out / "success.png").stat().st_size > 0
 
     def broken(*a):
@@ -143,8 +139,8 @@ def test_eval_and_sim_sweep_write_results_then_config_with_provenance(tmp_path, 
     assert json.loads((out / "config.json").read_text())["envs"] == 8
 
     sweep_out = tmp_path / "sweep"
-    payload = sim_scaling.sweep(sim_scaling.SimSweepConfig(task="put_carrot_on_plate", policy="P", verifier="V",
-                                                           selector="robomonkey", ks=(8, 16), envs=8), str(sweep_out))
+    payload = sim_scaling.sweep(sim_scaling.SimSweepConfig(task="put_carrot_on_plate", policy="P",
+                                                           selector="sim-oracle", ks=(8, 16), envs=8), str(sweep_out))
     assert payload["successes"] == [4, 5]
     assert json.loads((sweep_out / "sim_scaling.json").read_text())["k"] == [8, 16]
     assert "## How this report was produced" in (sweep_out / "report.md").read_text()

@@ -324,6 +324,22 @@ def test_verifier_scorer_and_continued_training(hf, tmp_path, capsys):
                  "--set", "model.lora.rank=8"]) == 2
     err = capsys.readouterr().err
     assert "lora_a" in err and "--lora-rank R" in err and not refused.exists(), err
+    # The check falls back past a newest step whose metadata cannot be read, as the restore does.
+    shutil.copytree(os.path.join(run, "checkpoints", "0"), os.path.join(run, "checkpoints", "7"))
+    with open(os.path.join(run, "checkpoints", "7", "state", "_METADATA"), "w") as f:
+        f.write("{not json")
+    assert main(["verifier", "train", "--init", run, "--prefs", prefs, "--run", str(refused),
+                 "--set", "model.lora.rank=8"]) == 2
+    assert "lora_a" in capsys.readouterr().err and not refused.exists()
+    shutil.rmtree(os.path.join(run, "checkpoints", "7"))
+    # A started run resumes from its own checkpoints: --init's may be gone by then (freed disk).
+    init, started = str(tmp_path / "init_copy"), str(tmp_path / "started")
+    shutil.copytree(run, init)
+    argv = ["verifier", "train", "--init", init, "--prefs", prefs, "--run", started, "--no-progress",
+            "--set", "steps=1", "--set", "groups_per_batch=8", "--set", "async_checkpoints=false"]
+    assert main(argv) == 0
+    shutil.rmtree(os.path.join(init, "checkpoints"))
+    assert main(argv) == 0, capsys.readouterr().err
 
 
 def _load_with(run, cfg, train_cfg):

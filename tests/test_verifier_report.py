@@ -292,6 +292,40 @@ def test_an_unreadable_checkpoint_leaves_one_warning_not_orbaxs_abandoned_reads(
     assert len(proc.stderr.splitlines()) < 20, proc.stderr[:3000]
 
 
+OTHER_CODES_REPORTS = """
+import asyncio, gc, tempfile
+from rmjax.checkpoint import checkpoint_manager
+checkpoint_manager(tempfile.mkdtemp())  # the filters are in place from here on
+
+async def mine():
+    raise ValueError("my own bug")
+
+async def forgotten():
+    pass
+
+loop = asyncio.new_event_loop()
+task = loop.create_task(mine())
+loop.run_until_complete(asyncio.sleep(0.01))
+del task
+forgotten()
+gc.collect()
+loop.close()
+"""
+
+
+def test_the_quieting_leaves_other_codes_asyncio_reports_alone():
+    """The filters match orbax's abandoned reads only: a failing task nobody awaited and a coroutine
+    never awaited, in a script's own code, still print after a checkpoint manager has been made."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", OTHER_CODES_REPORTS], capture_output=True, text=True, timeout=120,
+                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Task exception was never retrieved" in proc.stderr and "my own bug" in proc.stderr, proc.stderr
+    assert "coroutine 'forgotten' was never awaited" in proc.stderr, proc.stderr
+
+
 def test_report_help_explains_every_flag(capsys):
     with pytest.raises(SystemExit) as e:
         cli.main(["report", "verifier", "--help"])
