@@ -43,7 +43,7 @@ def _orbax_frames(tb) -> bool:
     return False
 
 
-def _closed_loop_callback(exc: BaseException) -> bool:
+def _on_closed_event_loop(exc: BaseException) -> bool:
     """A TensorStore callback's `loop.call_soon_threadsafe` on the event loop orbax already closed."""
     tb = exc.__traceback__
     while tb is not None:
@@ -86,7 +86,7 @@ def quiet_abandoned_reads() -> None:
 
     def hook(unraisable) -> None:
         coroutine = getattr(unraisable.object, "cr_code", None)
-        if not (_closed_loop_callback(unraisable.exc_value) or
+        if not (_on_closed_event_loop(unraisable.exc_value) or
                 (coroutine is not None and _ORBAX_DIR in coroutine.co_filename)):
             previous(unraisable)
 

@@ -8,11 +8,10 @@ on a `(data, fsdp, tensor)` mesh (`rmjax.sharding`), with parameters placed by t
 Around it, `fit` keeps a run directory that survives anything: the resolved config is checked on
 every start (a different one is an error), orbax checkpoints hold the model, optimizer and step,
 and each process's loader position is saved beside them (`loader_states/`), so a re-run after
-`kill -9` resumes at the exact next batch and
-reaches the same parameters; SIGTERM saves and exits cleanly (every process at one agreed step
-under jax.distributed); a non-finite loss stops the run before anything is saved from it; a
-checkpoint that cannot be restored is reported and the one before it is used. Metrics go to
-`metrics.jsonl` and TensorBoard event files.
+`kill -9` resumes at the exact next batch and reaches the same parameters; SIGTERM saves and exits
+cleanly (every process at one agreed step under jax.distributed); a non-finite loss stops the run
+before anything is saved from it; a checkpoint that cannot be restored is reported and the one
+before it is used. Metrics go to `metrics.jsonl` and TensorBoard event files.
 """
 
 from __future__ import annotations
