@@ -750,9 +750,9 @@ def rows_train(jobs_out, peak) -> list[dict]:
             gm = r["gemm"]
             # Timed apart, the step can come out faster than its loss + gradients alone (noise, or
             # XLA fusing the update into the backward pass): no update time is claimed then.
-            update = step - r["grad_s"]
-            update = (f"+ update {_seconds(update)}" if update > 0 else
-                      f"the whole step {_seconds(-update)} faster than that (no update time to attribute)")
+            update_s = step - r["grad_s"]
+            update = (f"+ update {_seconds(update_s)}" if update_s > 0 else
+                      f"the whole step {_seconds(-update_s)} faster than that (no update time to attribute)")
             note += (f"; where the time goes: loss {_seconds(r['forward_s'])}, + gradients {_seconds(r['grad_s'])}, "
                      f"{update}; its Linear matmuls alone take {_seconds(gm['seconds'])} "
                      f"({_si(gm['flops'] / gm['seconds'], 'FLOP/s')}), so MFU can be at most "

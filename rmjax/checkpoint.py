@@ -84,7 +84,7 @@ def _path_key(path) -> str:
     return "/".join(parts)
 
 
-def _shapes(tree: Any) -> dict[str, tuple[int, ...]]:
+def tree_shapes(tree: Any) -> dict[str, tuple[int, ...]]:
     """`{"a/b/kernel": shape}` for every array-like leaf of `tree`."""
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
     return {_path_key(path): tuple(np.shape(leaf) if not hasattr(leaf, "shape") else leaf.shape)
@@ -171,7 +171,7 @@ class Checkpointer:
         """
         path = self._item_folder(step, name)
         try:
-            shapes = _shapes(item_metadata_tree(path))
+            shapes = tree_shapes(item_metadata_tree(path))
         except Exception as e:  # orbax raises many types for damaged files
             raise self._unreadable(step, name, e) from None
         if not shapes:  # what orbax gives for a truncated metadata file, not a config mismatch
@@ -189,7 +189,7 @@ class Checkpointer:
         where = f"{self.directory} step {step}"
         args = {}
         for name, target in targets.items():
-            check_shapes(name, self._saved_shapes(step, name), _shapes(_to_tree(target)), where)
+            check_shapes(name, self._saved_shapes(step, name), tree_shapes(_to_tree(target)), where)
             tree = _to_tree(target)
             # Restore onto this process's first device unless the target says where: a checkpoint
             # written on another machine (CPU here, GPU there) records a sharding that cannot apply.

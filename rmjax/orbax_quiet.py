@@ -35,22 +35,18 @@ def orbax_warnings_off():
         absl_log.setLevel(level)
 
 
-def _orbax_frames(tb) -> bool:
+def _codes(exc: BaseException | None):
+    """The code objects of `exc`'s traceback, outermost first."""
+    tb = exc.__traceback__ if exc is not None else None
     while tb is not None:
-        if _ORBAX_DIR in tb.tb_frame.f_code.co_filename:
-            return True
+        yield tb.tb_frame.f_code
         tb = tb.tb_next
-    return False
 
 
 def _on_closed_event_loop(exc: BaseException) -> bool:
     """A TensorStore callback's `loop.call_soon_threadsafe` on the event loop orbax already closed."""
-    tb = exc.__traceback__
-    while tb is not None:
-        if tb.tb_frame.f_code.co_name == "call_soon_threadsafe":
-            return isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed"
-        tb = tb.tb_next
-    return False
+    return (isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed"
+            and any(code.co_name == "call_soon_threadsafe" for code in _codes(exc)))
 
 
 class _AbandonedReadFilter(logging.Filter):
@@ -61,7 +57,7 @@ class _AbandonedReadFilter(logging.Filter):
         if "exception was never retrieved" not in text:
             return True
         exc = record.exc_info[1] if record.exc_info else None
-        ours = any(s in text for s in _TENSORSTORE_TEXT) or (exc is not None and _orbax_frames(exc.__traceback__))
+        ours = any(s in text for s in _TENSORSTORE_TEXT) or any(_ORBAX_DIR in c.co_filename for c in _codes(exc))
         return not ours
 
 

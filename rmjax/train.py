@@ -36,7 +36,7 @@ from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from rmjax import config as config_lib
-from rmjax.checkpoint import check_shapes, checkpoint_manager, item_metadata_tree
+from rmjax.checkpoint import check_shapes, checkpoint_manager, item_metadata_tree, tree_shapes
 from rmjax.errors import ConfigError, UserError, brief
 from rmjax.fileio import (append_json_line, atomic_write_bytes, atomic_write_text, read_json, require_folder,
                           truncate_json_lines)
@@ -497,12 +497,10 @@ def resolved(train_cfg: TrainConfig, **others) -> dict:
 
 
 def _model_shapes(tree) -> dict[str, tuple]:
-    """`{"decoder/layers/0/attn/q/kernel": shape}` of a model tree: a pure dict of arrays or shape
-    structs, or orbax's metadata of a saved nnx state, whose Variables keep each array under a
-    trailing "value" key (dropped here, so the two compare)."""
-    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
-    key = lambda p: "/".join(str(getattr(e, "key", getattr(e, "name", getattr(e, "idx", e)))) for e in p)  # noqa: E731
-    return {key(p).removesuffix("/value"): tuple(leaf.shape) for p, leaf in leaves if hasattr(leaf, "shape")}
+    """`tree_shapes` of a model tree: a pure dict of arrays or shape structs, or orbax's metadata of
+    a saved nnx state, whose Variables keep each array under a trailing "value" key (dropped here,
+    so the two compare)."""
+    return {key.removesuffix("/value"): shape for key, shape in tree_shapes(tree).items()}
 
 
 def checkpoint_steps(run_dir: str) -> list[int]:

@@ -275,16 +275,21 @@ for _ in range(3):
 """
 
 
+def _python(script: str, *args: str, timeout: float):
+    """`python -c script args` from the repository root, its output captured: what a fresh process
+    prints to stderr is what these tests check."""
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, timeout=timeout,
+                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
 def test_an_unreadable_checkpoint_leaves_one_warning_not_orbaxs_abandoned_reads(fixture_dirs):
     """orbax's reads abandoned by the failed restore once printed thousands of lines of tracebacks
     (closed event loop, unretrieved tasks, collected coroutines) around the one-line warning; three
     loads in one process made them come every time."""
-    import subprocess
-    import sys
-
-    run = _damaged_newest(fixture_dirs)
-    proc = subprocess.run([sys.executable, "-c", LOAD_THRICE, run], capture_output=True, text=True, timeout=300,
-                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    proc = _python(LOAD_THRICE, _damaged_newest(fixture_dirs), timeout=300)
     assert proc.returncode == 0 and proc.stdout.split() == ["2", "2", "2"], proc.stderr[-3000:]
     assert proc.stderr.count("cannot be restored") == 3
     for noise in ("Event loop is closed", "never retrieved", "never awaited", "Exception ignored"):
@@ -316,11 +321,7 @@ loop.close()
 def test_the_quieting_leaves_other_codes_asyncio_reports_alone():
     """The filters match orbax's abandoned reads only: a failing task nobody awaited and a coroutine
     never awaited, in a script's own code, still print after a checkpoint manager has been made."""
-    import subprocess
-    import sys
-
-    proc = subprocess.run([sys.executable, "-c", OTHER_CODES_REPORTS], capture_output=True, text=True, timeout=120,
-                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    proc = _python(OTHER_CODES_REPORTS, timeout=120)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Task exception was never retrieved" in proc.stderr and "my own bug" in proc.stderr, proc.stderr
     assert "coroutine 'forgotten' was never awaited" in proc.stderr, proc.stderr
