@@ -43,6 +43,9 @@ class PrefsConfig:
 
     data_dir: str
     policy: str  # a policy run directory, or "random" for the policy-free sampler
+    # The policy run's checkpoint step. None: its latest, pinned by `pin_policy_step` when the folder is
+    # started and recorded in config.json, so a resume samples the same policy though training went on.
+    policy_step: int | None = None
     split: str = "train"
     # Actions of every split are normalized (NRMSE labels, k-means, the random box) with the
     # training split's statistics, as OpenVLA's are: a held-out set labelled with its own would
@@ -68,6 +71,8 @@ class PrefsConfig:
             if self.sampler == "gaussian":
                 raise ConfigError("the gaussian sampler needs a policy run to fit on; --policy random has none")
             object.__setattr__(self, "sampler", "random")
+            if self.policy_step is not None:
+                raise ConfigError("policy_step is for a policy run; --policy random has no checkpoints")
         if self.n < 2:
             raise ConfigError(f"n must be at least 2 (N policy samples are clustered to K >= 2), got {self.n}")
         if self.k < 2:
@@ -96,6 +101,23 @@ class PrefsConfig:
 DATASET_FILE = "dataset.json"  # the input's identity (data_pipeline.stats.dataset_identity), checked on resume
 
 
+def pin_policy_step(cfg: PrefsConfig, out: str) -> PrefsConfig:
+    """`cfg` with `policy_step` set: the one OUT/config.json records when resuming, else the policy
+    run's latest checkpoint (unchanged for --policy random or a step given explicitly)."""
+    if cfg.policy == "random" or cfg.policy_step is not None:
+        return cfg
+    path = os.path.join(out, "config.json")
+    if os.path.exists(path):
+        recorded = read_json(path, "use a new --out")
+        if "policy_step" not in recorded:  # started before steps were pinned: resumes on the latest
+            return cfg
+        if recorded["policy_step"] is not None:
+            return dataclasses.replace(cfg, policy_step=int(recorded["policy_step"]))
+    from rmjax.policy_io import latest_policy_step
+
+    return dataclasses.replace(cfg, policy_step=latest_policy_step(cfg.policy))
+
+
 def check_config(cfg: PrefsConfig, out: str) -> bool:
     """True if OUT/config.json exists and equals `cfg`, False if absent; a different one is an error
     (no silent mixing of two configs in one folder)."""
@@ -104,8 +126,9 @@ def check_config(cfg: PrefsConfig, out: str) -> bool:
         return False
     existing = read_json(path, "use a new --out")
     wanted = cfg.to_dict()
-    if existing != wanted:
-        diff = sorted(k for k in set(existing) | set(wanted) if existing.get(k) != wanted.get(k))
+    # A key absent there reads as None: folders from before a field existed resume at its default.
+    diff = sorted(k for k in set(existing) | set(wanted) if existing.get(k) != wanted.get(k))
+    if diff:
         detail = ", ".join(f"{k}: {existing.get(k)!r} there vs {wanted.get(k)!r} now" for k in diff)
         raise ConfigError(f"{out} holds preferences of another config ({detail}); use a new --out "
                           f"or the same flags to resume")
@@ -154,8 +177,11 @@ class _BatchRunner:
         @jax.jit
         def run(rng, obs, instructions, a_star):
             sample_rng, cluster_rng = jax.random.split(rng)
-            samples = sampler.sample(sample_rng, obs, instructions, n, temperature)
-            return cluster(cluster_rng, samples.astype(jnp.float32), a_star)
+            samples = sampler.sample(sample_rng, obs, instructions, n, temperature).astype(jnp.float32)
+            # A NaN sample would win every argmin in k-means and its label's comparisons, so a row
+            # with one is refused (on the host, where the shard and step can be named).
+            finite = jnp.all(jnp.isfinite(samples), axis=(1, 2))
+            return (*cluster(cluster_rng, samples, a_star), finite)
 
         self.run = run
 
@@ -174,13 +200,12 @@ class _BatchRunner:
 
     @staticmethod
     def fetch(launched, n: int):
-        """The first `n` rows of a launched batch's (actions, nrmse, valid), on the host."""
-        chosen, err, valid = launched
-        return np.asarray(chosen)[:n], np.asarray(err)[:n], np.asarray(valid)[:n]
+        """The first `n` rows of a launched batch's (actions, nrmse, valid, finite), on the host."""
+        return tuple(np.asarray(x)[:n] for x in launched)
 
 
-def _shard_groups(runner: _BatchRunner, key, tuples: list[StepTuple]):
-    """Groups of one shard, plus its summary counts."""
+def _shard_groups(runner: _BatchRunner, key, tuples: list[StepTuple], name: str = ""):
+    """Groups of one shard (file `name`), plus its summary counts."""
     groups, comparisons, ties, errs = [], 0, 0, []
     size = runner.cfg.batch_size
     batches = [tuples[start:start + size] for start in range(0, len(tuples), size)]
@@ -198,7 +223,13 @@ def _shard_groups(runner: _BatchRunner, key, tuples: list[StepTuple]):
             yield ahead
 
     for batch, pending in launched():
-        chosen, err, valid = runner.fetch(pending, len(batch))
+        chosen, err, valid, finite = runner.fetch(pending, len(batch))
+        if not finite.all():
+            t = batch[int(np.argmin(finite))]
+            raise DataError(f"the {runner.cfg.sampler} sampler returned a non-finite action (NaN or inf) among "
+                            f"its {runner.cfg.n} samples for this step, making {name}: its labels would be "
+                            f"arbitrary; check the policy checkpoint or server", source=runner.cfg.data_dir,
+                            split=runner.cfg.split, episode=t.episode_index, step=t.step)
         for t, a, e, v in zip(batch, chosen, err, valid):
             c, tie = comparison_counts(e, v)
             comparisons += c
@@ -216,7 +247,10 @@ def _shard_groups(runner: _BatchRunner, key, tuples: list[StepTuple]):
 
 def generate(cfg: PrefsConfig, out: str, process_index: int, make_sampler: Callable[[ActionStats], Sampler],
              progress: bool = False) -> dict:
-    """Generate (or resume) this process's shards under `out`; returns its manifest."""
+    """Generate (or resume) this process's shards under `out`; returns its manifest.
+
+    `make_sampler` must sample the policy checkpoint `pin_policy_step(cfg, out).policy_step` (the
+    caller pins it first, so both agree)."""
     if not 0 <= process_index < cfg.num_processes:
         raise ConfigError(f"process index {process_index} is outside 0..{cfg.num_processes - 1}")
     require_folder(out, "--out")
@@ -227,6 +261,7 @@ def generate(cfg: PrefsConfig, out: str, process_index: int, make_sampler: Calla
                         split=cfg.split)
     if cfg.policy != "random" and not os.path.isdir(cfg.policy):
         raise ConfigError(f"policy run {cfg.policy!r} does not exist (train one with 'rmjax policy train')")
+    cfg = pin_policy_step(cfg, out)
     resuming = check_config(cfg, out)
     reader = cfg.reader(process_index)
     stats_reader = dataclasses.replace(reader, split=cfg.stats_split)
@@ -270,10 +305,12 @@ def generate(cfg: PrefsConfig, out: str, process_index: int, make_sampler: Calla
         bar.update(len(chunk))
         if j < done:
             continue  # made before the interruption; its tuples are read to keep the stream aligned
-        groups, summary = _shard_groups(runner, jax.random.fold_in(base_key, j), chunk)
         name = shards.shard_name(process_index, cfg.num_processes, j)
-        count, digest = shards.write_shard(os.path.join(out, name), (shards.encode_group(g) for g in groups))
-        manifest["shards"].append({"file": name, "index": j, "sha256": digest, **summary})
+        groups, summary = _shard_groups(runner, jax.random.fold_in(base_key, j), chunk, name)
+        path = os.path.join(out, name)
+        count, digest = shards.write_shard(path, (shards.encode_group(g) for g in groups))
+        manifest["shards"].append({"file": name, "index": j, "sha256": digest, "bytes": os.path.getsize(path),
+                                   **summary})
         shards.save_manifest(mpath, manifest)
     bar.close()
     manifest.update(complete=True, skipped_episodes=skips.episodes, skipped_reasons=dict(skips.reasons))

@@ -95,7 +95,7 @@ def make_loader(cfg: LoaderConfig) -> grain.DataLoader | Iterator[dict]:
     if not os.path.isdir(cfg.prefs_dir):
         raise ConfigError(f"preference folder {cfg.prefs_dir!r} does not exist (or is not a folder); make it "
                           f"with 'rmjax prefs generate'")
-    paths = shards.shard_paths(cfg.prefs_dir)
+    paths = shards.loadable_shard_paths(cfg.prefs_dir)
     if not paths:
         raise ConfigError(f"{cfg.prefs_dir!r} holds no complete preference shards")
     source = grain.sources.ArrayRecordDataSource(paths)

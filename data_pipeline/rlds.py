@@ -31,7 +31,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from rmjax.actions import ACTION_DIM, ActionStats, normalize
+from rmjax.actions import ACTION_DIM, NUM_NORMALIZED, ActionStats, normalize
 from rmjax.errors import ConfigError, DataError
 from data_pipeline.images import decode_image
 from data_pipeline.shards import slice_bounds
@@ -295,6 +295,14 @@ def _check_episode(steps: dict, index: int, cfg: ReaderConfig, source: str) -> E
             t, d = map(int, np.argwhere(bad)[0])
             raise DataError(f"non-finite value ({value[t, d]}) at dim {d}", feature=name, step=t, **where)
         arrays[key] = value.astype(np.float32, copy=False)
+    gripper = arrays["action"][:, NUM_NORMALIZED]  # the last dim
+    outside = (gripper < 0.0) | (gripper > 1.0)
+    if outside.any():
+        # Bridge's gripper action is in [0, 1] (1 open); data in -1/+1 or 0..255 would pass every
+        # other check and silently skew NRMSE (a gripper range of 1), the tokens and the majority vote.
+        t = int(np.argmax(outside))
+        raise DataError(f"gripper value {gripper[t]:g} at dim {NUM_NORMALIZED} is outside Bridge's [0, 1] (1 open); "
+                        f"convert the dataset's gripper convention first", feature="action", step=t, **where)
     for t, image in enumerate(steps["image"]):
         # The bytes are decoded later, by the loader; a record that is no image at all is found here,
         # where it can be skipped, from its first bytes (a full decode here would decode every frame twice).

@@ -18,6 +18,7 @@ import numpy as np
 
 from rmjax.actions import ACTION_DIM
 from rmjax.errors import ConfigError
+from rmjax.fileio import require_folder
 from data_pipeline.tf_cpu import tfds
 
 STEP_FLOAT_FEATURES = ("reward", "discount")
@@ -101,6 +102,7 @@ def check_target(out_dir: str, name: str = "bridge_dataset", version: str = "1.0
     """Raises `ConfigError` unless `out_dir` can take a new dataset `name/version`: a dataset already
     there, or `out_dir` itself a dataset's folder (the reader would then find two), is refused, so a
     caller can check before minutes of work rather than after."""
+    require_folder(out_dir, "--out")
     root = os.path.abspath(out_dir)
     final = os.path.join(root, name, version)
     if os.path.exists(final):

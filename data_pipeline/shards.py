@@ -26,7 +26,7 @@ import msgpack
 import numpy as np
 from array_record.python import array_record_module
 
-from rmjax.errors import DataError
+from rmjax.errors import ConfigError, DataError
 from rmjax.fileio import atomic_write_json
 
 STATS_FILE = "stats.json"  # the dataset's action statistics, for tokenizing actions without the dataset
@@ -143,6 +143,35 @@ def all_manifests(out: str) -> list[dict]:
 def shard_paths(out: str) -> list[str]:
     """The complete shards recorded in the manifests under `out`, in (process, shard) order."""
     return [os.path.join(out, s["file"]) for m in all_manifests(out) for s in m["shards"]]
+
+
+def loadable_shard_paths(out: str) -> list[str]:
+    """`shard_paths` of a finished folder, each checked to exist at its recorded size.
+
+    Refused up front rather than met mid-run: a folder whose generation has not finished (training
+    would quietly use part of it) and a shard that is gone or cut short (a partial copy), which the
+    ArrayRecord reader would only report as a bare RuntimeError somewhere in an epoch.
+    """
+    manifests = all_manifests(out)
+    if manifests:
+        count = manifests[0]["num_processes"]
+        done = {m["process_index"] for m in manifests if m["complete"] and m["num_processes"] == count}
+        if done != set(range(count)):
+            missing = ", ".join(str(p) for p in sorted(set(range(count)) - done))
+            raise ConfigError(f"{out!r} is unfinished: process(es) {missing} of {count} have not completed "
+                              f"generation; rerun 'rmjax prefs generate' with the same flags to finish it")
+    paths = []
+    for m in manifests:
+        for entry in m["shards"]:
+            path = os.path.join(out, entry["file"])
+            size = os.path.getsize(path) if os.path.exists(path) else None
+            if size is None or size != entry.get("bytes", size):
+                problem = ("is missing" if size is None else
+                           f"has {size} bytes, {entry['bytes']} were written (cut short or replaced)")
+                raise DataError(f"preference shard {problem}; copy the folder again or regenerate it "
+                                f"(rerun 'rmjax prefs generate' with the same flags)", source=path)
+            paths.append(path)
+    return paths
 
 
 def slice_bounds(num_items: int, index: int, count: int) -> tuple[int, int]:

@@ -38,7 +38,8 @@ def synthetic_dataset(folder: str, episodes: int, steps: int, size: int = 256) -
         frames = np.stack([np.stack([base, base[::-1], base.T], -1)] * steps)
         frames = np.clip(frames + rng.integers(0, 8, frames.shape), 0, 255).astype(np.uint8)
         return make_episode(images={"image_0": frames}, states=rng.normal(size=(steps, 7)),
-                            actions=rng.normal(0, 0.01, size=(steps, 7)), instruction=f"task {i % 5}")
+                            actions=np.c_[rng.normal(0, 0.01, size=(steps, 6)), rng.integers(0, 2, (steps, 1))],
+                            instruction=f"task {i % 5}")
     return write_rlds(folder, {"train": (ep(i) for i in range(episodes))}, bridge_features((size, size)))
 
 

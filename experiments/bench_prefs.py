@@ -66,7 +66,8 @@ def synthetic(folder, episodes, steps, size) -> str:
 
     rng = np.random.default_rng(1)
     eps = (make_episode(images={"image_0": rng.integers(0, 255, (steps, size, size, 3), dtype=np.uint8)},
-                        states=rng.normal(size=(steps, 7)), actions=rng.normal(0, 0.01, size=(steps, 7)),
+                        states=rng.normal(size=(steps, 7)),
+                        actions=np.c_[rng.normal(0, 0.01, size=(steps, 6)), rng.integers(0, 2, (steps, 1))],
                         instruction=f"task {i % 8}") for i in range(episodes))
     return write_rlds(folder, {"train": eps}, bridge_features((size, size)))
 

@@ -169,6 +169,7 @@ def make_selector(name: str, policy, score_fn, stats, cfg: EvalConfig, env=None)
 
 def run_task(task: str, cfg: EvalConfig, policy, make_score) -> dict:
     from sim_mjx.env import make_env, physics_jit
+    from sim_mjx.tasks import TASK_NAMES
 
     env = make_env(task, image_size=policy.image_size[0])
     instr = jnp.asarray(encode_instructions([env.instruction] * cfg.envs, policy.instruction_len))
@@ -184,8 +185,11 @@ def run_task(task: str, cfg: EvalConfig, policy, make_score) -> dict:
             obs = {"image": env.render(state), "state": env.observation(state)}
             return env.step(state, selector.select(key, obs, instr, *((state,) if needs_state else ())))
 
-        state = env.jit.reset(jax.random.fold_in(jax.random.key(cfg.seed), 0), cfg.envs)  # same starts for all
-        key = jax.random.fold_in(jax.random.key(cfg.seed), 1)
+        # The same starts for every selector; each task its own (most share the source's xy range,
+        # and pooled intervals count the tasks' episodes as independent).
+        task_key = jax.random.fold_in(jax.random.key(cfg.seed), TASK_NAMES.index(task))
+        state = env.jit.reset(jax.random.fold_in(task_key, 0), cfg.envs)
+        key = jax.random.fold_in(task_key, 1)
         horizon = env.config.max_episode_steps if cfg.horizon is None else cfg.horizon
         for t in range(horizon):
             state = control(jax.random.fold_in(key, t), state)

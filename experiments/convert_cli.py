@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from experiments.help_format import HelpFormatter
+from experiments.help_format import HelpFormatter, seed
 from rmjax.errors import ConfigError
 
 
@@ -62,6 +62,6 @@ def register(groups) -> None:
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32", help="compute dtype of the run")
     p.add_argument("--param-dtype", choices=("float32", "bfloat16"), default="float32",
                    help="dtype the weights are stored and trained in")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random reward head / fresh adapters")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the random reward head / fresh adapters")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=_cmd_llava)

@@ -34,7 +34,7 @@ import sys
 import numpy as np
 
 from data_pipeline import shards
-from experiments.help_format import HelpFormatter
+from experiments.help_format import HelpFormatter, seed
 from experiments.provenance import provenance, provenance_markdown
 from experiments.scaling_law import save_figure, style_axes
 from rmjax.errors import EXIT_USER_ERROR, ConfigError, DataError, UserError
@@ -135,7 +135,8 @@ def write_subset(prefs: str, out: str, records: list[bytes], counts: np.ndarray,
                                                             **source, comparison_budget=budget))
     shards.save_manifest(manifest_path, {
         "process_index": 0, "num_processes": 1, "complete": True,
-        "shards": [{"file": name, "index": 0, "sha256": digest, "groups": count,
+        "shards": [{"file": name, "index": 0, "sha256": digest, "bytes": os.path.getsize(os.path.join(out, name)),
+                    "groups": count,
                     "comparisons": summary["comparisons"], "ties": ties, "valid_actions": int(errs.size),
                     "nrmse_sum": float(errs.sum()), "nrmse_min": float(errs.min()), "nrmse_max": float(errs.max())}]})
     return summary
@@ -343,7 +344,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=1e-3, help="learning rate")
     p.add_argument("--alpha", type=float, default=0.1, help="margin weight of the BT loss")
     p.add_argument("--loss", default="bt", choices=("bt", "regression"), help="training loss")
-    p.add_argument("--seed", type=int, default=0, help="subset order, training and evaluation seed")
+    p.add_argument("--seed", type=seed, default=0, help="subset order, training and evaluation seed")
     p.add_argument("--heldout-groups", type=int, default=0, help="held-out groups to score (0: all)")
     p.add_argument("--delta-threshold", type=float, default=0.1, help="Δ* for the clear-pair metrics")
     p.add_argument("--sim-envs", type=int, default=0,

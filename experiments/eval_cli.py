@@ -6,7 +6,7 @@ import argparse
 import json
 import os
 
-from experiments.help_format import HelpFormatter
+from experiments.help_format import HelpFormatter, seed
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
@@ -33,7 +33,7 @@ def add_closed_loop_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policy", required=True, help="base policy run directory")
     parser.add_argument("--verifier", help="verifier run directory (needed by robomonkey and sample-verify)")
     parser.add_argument("--envs", type=int, default=64, help="envs (episodes) per task and selector or K̂")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the initial states and sampling")
+    parser.add_argument("--seed", type=seed, default=0, help="seed of the initial states and sampling")
     parser.add_argument("--n-samples", type=int, default=5,
                         help="N̂: policy samples per step (RoboMonkey's Gaussian fit)")
     parser.add_argument("--temperature", type=float, default=1.0, help="policy sampling temperature T")

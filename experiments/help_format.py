@@ -1,8 +1,11 @@
-"""The `--help` layout every `rmjax` command uses."""
+"""The `--help` layout and the flag types every `rmjax` command shares."""
 
 from __future__ import annotations
 
 import argparse
+
+from rmjax.config import check_seed
+from rmjax.errors import ConfigError
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -15,3 +18,11 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         if action.default is None or "default" in text:
             return text
         return super()._get_help_string(action)
+
+
+def seed(text: str) -> int:
+    """argparse type of `--seed`: an int in [0, 2**32) (argparse then exits 2 naming the flag)."""
+    try:
+        return check_seed(int(text))
+    except (ValueError, ConfigError) as e:
+        raise argparse.ArgumentTypeError(str(e) if isinstance(e, ConfigError) else f"not an integer: {text!r}")

@@ -7,7 +7,7 @@ import json
 import os
 import sys
 
-from experiments.help_format import HelpFormatter
+from experiments.help_format import HelpFormatter, seed
 from rmjax.models.policy import PRESETS
 
 _HELP = HelpFormatter
@@ -67,7 +67,7 @@ def register(groups) -> None:
                     help="model preset: tiny (<1M parameters, CPU tests) or small (a few M)")
     tr.add_argument("--batch-size", type=int, default=64, help="tuples per batch")
     tr.add_argument("--lr", type=float, default=3e-4, help="peak AdamW learning rate (warm-up, then cosine)")
-    tr.add_argument("--seed", type=int, default=0, help="seed of parameter initialization and data order")
+    tr.add_argument("--seed", type=seed, default=0, help="seed of parameter initialization and data order")
     tr.add_argument("--image-size", type=int, default=64,
                     help="images are resized to this square size; a multiple of the preset's patch size")
     tr.add_argument("--split", default="train", help="dataset split to train on")

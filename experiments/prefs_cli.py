@@ -6,11 +6,11 @@ import argparse
 import json
 import sys
 
-from experiments.help_format import HelpFormatter
+from experiments.help_format import HelpFormatter, seed
 
 
 def _cmd_prefs_generate(args: argparse.Namespace) -> int:
-    from data_pipeline.generate import PrefsConfig, generate
+    from data_pipeline.generate import PrefsConfig, generate, pin_policy_step
 
     process_index, num_processes = args.process_id, args.num_processes
     if args.distributed:
@@ -18,15 +18,17 @@ def _cmd_prefs_generate(args: argparse.Namespace) -> int:
 
         jax.distributed.initialize()
         process_index, num_processes = jax.process_index(), jax.process_count()
-    cfg = PrefsConfig(data_dir=args.data_dir, policy=args.policy, split=args.split, stats_split=args.stats_split,
+    cfg = PrefsConfig(data_dir=args.data_dir, policy=args.policy, policy_step=args.policy_step, split=args.split,
+                      stats_split=args.stats_split,
                       image_key=args.image_key, on_bad=args.on_bad, sampler=args.sampler, n=args.n, k=args.k, temperature=args.temperature,
                       gaussian_base=args.gaussian_base, seed=args.seed, groups_per_shard=args.groups_per_shard,
                       batch_size=args.batch_size, kmeans_iters=args.kmeans_iters, num_processes=num_processes)
     from rmjax.policy_io import make_sampler
 
+    cfg = pin_policy_step(cfg, args.out)  # the checkpoint a resume keeps sampling, though training went on
     # PrefsConfig records sampler "random" whenever --policy random, so the kind alone decides.
     manifest = generate(cfg, args.out, process_index,
-                        lambda stats: make_sampler(cfg.sampler, cfg.policy, stats, cfg.gaussian_base),
+                        lambda stats: make_sampler(cfg.sampler, cfg.policy, stats, cfg.gaussian_base, cfg.policy_step),
                         progress=not args.no_progress and sys.stderr.isatty())
     shards = manifest["shards"]
     print(json.dumps({"out": args.out, "process": process_index, "shards": len(shards),
@@ -60,6 +62,9 @@ def register(groups) -> None:
     gen.add_argument("--data-dir", required=True, help="Bridge-format RLDS dataset folder")
     gen.add_argument("--policy", required=True,
                      help="policy run directory (from 'rmjax policy train'), or 'random' for uniform action tokens")
+    gen.add_argument("--policy-step", type=int, default=None,
+                     help="checkpoint step of the policy run to sample (default: its latest when OUT is started; "
+                          "recorded in OUT/config.json, so a resume samples the same one though training went on)")
     gen.add_argument("--out", required=True, help="output folder for config, manifests and shards")
     gen.add_argument("--sampler", choices=("policy", "gaussian", "random"), default="policy",
                      help="candidates: policy samples at --temperature; a Gaussian fitted on --gaussian-base policy "
@@ -68,7 +73,7 @@ def register(groups) -> None:
     gen.add_argument("--k", type=int, default=8, help="representatives kept per state (K), C(K,2) comparisons")
     gen.add_argument("--temperature", type=float, default=1.0, help="policy sampling temperature (0 = greedy)")
     gen.add_argument("--gaussian-base", type=int, default=4, help="policy samples the Gaussian is fitted on")
-    gen.add_argument("--seed", type=int, default=0, help="seed for the data order and all sampling")
+    gen.add_argument("--seed", type=seed, default=0, help="seed for the data order and all sampling")
     gen.add_argument("--split", default="train", help="dataset split")
     gen.add_argument("--stats-split", default="train",
                      help="split whose action statistics (q01/q99) normalize the actions: the training split, "

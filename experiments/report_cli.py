@@ -6,6 +6,8 @@ import argparse
 import json
 import os
 
+from experiments.help_format import seed
+
 
 def _cmd_report_verifier(args: argparse.Namespace) -> int:
     from experiments.verifier_report import ReportConfig, run_report
@@ -88,7 +90,7 @@ def register(groups) -> None:
                    help="groups per jitted scoring/sampling call; bounds memory (default: 16)")
     v.add_argument("--bootstrap", type=int, default=1000,
                    help="bootstrap resamples over groups for the 95%% intervals (default: 1000)")
-    v.add_argument("--seed", type=int, default=0,
+    v.add_argument("--seed", type=seed, default=0,
                    help="seed of the pair order, group choice, policy samples and bootstrap (default: 0)")
     v.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
     v.set_defaults(func=_cmd_report_verifier)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from experiments.help_format import HelpFormatter
+from experiments.help_format import HelpFormatter, seed
 
 
 def _cmd_demos(args: argparse.Namespace) -> int:
@@ -40,7 +40,7 @@ def register(groups) -> None:
                        help="more successful episodes per task, from the same rollouts, in split 'val' (held out)")
     demos.add_argument("--out", required=True, help="output folder (must not hold a dataset already)")
     demos.add_argument("--image-size", type=int, default=64, help="camera image side in pixels")
-    demos.add_argument("--seed", type=int, default=0, help="seed of the initial states and expert noise")
+    demos.add_argument("--seed", type=seed, default=0, help="seed of the initial states and expert noise")
     demos.add_argument("--batch-size", type=int, default=8, help="envs simulated at once")
     demos.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
     demos.set_defaults(func=_cmd_demos)

@@ -8,7 +8,7 @@ import os
 import sys
 
 from experiments.eval_cli import add_closed_loop_args
-from experiments.help_format import HelpFormatter
+from experiments.help_format import HelpFormatter, seed
 from rmjax.errors import ConfigError
 
 def _cmd_sweep_scaling(args: argparse.Namespace) -> int:
@@ -74,7 +74,7 @@ def register(groups) -> None:
     sc.add_argument("--chunk", type=int, default=1000, help="samples per device call (memory bound)")
     sc.add_argument("--batch", type=int, default=50, help="tuples per device call")
     sc.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the intervals")
-    sc.add_argument("--seed", type=int, default=0, help="seed for tuple choice and sampling")
+    sc.add_argument("--seed", type=seed, default=0, help="seed for tuple choice and sampling")
     sc.add_argument("--split", default="train", help="dataset split")
     sc.add_argument("--stats-split", default="train",
                     help="split whose action statistics normalize NRMSE (the training split, as OpenVLA's)")

@@ -18,6 +18,17 @@ from typing import Any, Sequence
 from rmjax.errors import ConfigError
 
 
+SEED_LIMIT = 2 ** 32  # jax.random.key keeps a seed's low 32 bits (x64 off): 2**32 + 5 is seed 5
+
+
+def check_seed(seed: int, name: str = "seed") -> int:
+    """`seed` if it is in [0, 2**32), else a ConfigError: larger ones would silently repeat small ones."""
+    if not 0 <= seed < SEED_LIMIT:
+        raise ConfigError(f"{name} must be in [0, 2**32), got {seed}: jax keeps only its low 32 bits, "
+                          f"so it would repeat seed {seed % SEED_LIMIT}")
+    return seed
+
+
 def _field_types(cls) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 

@@ -15,9 +15,18 @@ from rmjax.errors import ConfigError
 
 
 def require_folder(path: str, flag: str) -> None:
-    """A ConfigError when `path` (given as `flag`) exists and is not a folder; absent is fine."""
+    """A ConfigError unless `path` (an output folder, given as `flag`) is a folder or can be made one:
+    refused when it or the nearest existing folder above it is a file, or that folder is not writable,
+    before the work whose results would go there rather than after."""
     if os.path.exists(path) and not os.path.isdir(path):
         raise ConfigError(f"{flag} {path!r} is a file, not a folder")
+    above = os.path.abspath(path)
+    while not os.path.exists(above):
+        above = os.path.dirname(above)
+    if not os.path.isdir(above):
+        raise ConfigError(f"{flag} {path!r} cannot be made: {above!r} is a file, not a folder")
+    if not os.access(above, os.W_OK | os.X_OK):
+        raise ConfigError(f"{flag} {path!r}: {above!r} is not writable by this user")
 
 
 def atomic_write_bytes(path: str, data: bytes) -> None:

@@ -20,6 +20,20 @@ def _checkpoint_dir(run_dir: str) -> str:
     return inner if os.path.isdir(inner) else run_dir
 
 
+def latest_policy_step(run_dir: str) -> int:
+    """The newest checkpoint step of a policy run (ConfigError when it has none)."""
+    if not os.path.isdir(run_dir):
+        raise ConfigError(f"policy run {run_dir!r} does not exist (train one with 'rmjax policy train')")
+    ckpt = Checkpointer(_checkpoint_dir(run_dir), create=False)
+    try:
+        step = ckpt.latest_step()
+    finally:
+        ckpt.close()
+    if step is None:
+        raise ConfigError(f"{run_dir!r} holds no policy checkpoint (train one with 'rmjax policy train')")
+    return step
+
+
 def load_policy(run_dir: str, step: int | None = None) -> BasePolicySampler:
     """The policy of `run_dir` at `step` (default: the latest checkpoint), ready to `sample`.
 
@@ -47,14 +61,16 @@ def load_policy(run_dir: str, step: int | None = None) -> BasePolicySampler:
     return BasePolicySampler(graphdef, state, stats, config)
 
 
-def make_sampler(kind: str, policy_run: str | None, stats: ActionStats, gaussian_base: int = 4):
+def make_sampler(kind: str, policy_run: str | None, stats: ActionStats, gaussian_base: int = 4,
+                 step: int | None = None):
     """The candidate source by name: "random" (uniform tokens over `stats`), "policy" (the run's
-    samples) or "gaussian" (fitted on `gaussian_base` of the run's samples)."""
+    samples, from checkpoint `step`, default the latest) or "gaussian" (fitted on `gaussian_base` of
+    those samples)."""
     from rmjax.samplers import GaussianSampler, RandomSampler
 
     if kind == "random":
         return RandomSampler(stats)
     if kind not in ("policy", "gaussian"):
         raise ConfigError(f"unknown sampler {kind!r}; choose random, policy or gaussian")
-    base = load_policy(policy_run)
+    base = load_policy(policy_run, step)
     return GaussianSampler(base, num_base=gaussian_base, stats=stats) if kind == "gaussian" else base

@@ -37,6 +37,7 @@ from tqdm.auto import tqdm
 
 from rmjax.actions import ActionStats
 from rmjax.checkpoint import Checkpointer
+from rmjax.config import check_seed
 from rmjax.errors import ConfigError
 from rmjax.fileio import (append_json_line, atomic_write_figure, atomic_write_json, read_json, read_json_lines,
                           require_folder, truncate_json_lines)
@@ -77,6 +78,7 @@ class TrainConfig:
             raise ConfigError(f"train config: end_lr_ratio must be in [0, 1], got {self.end_lr_ratio}")
         if self.weight_decay < 0 or self.grad_clip < 0:
             raise ConfigError("train config: weight_decay and grad_clip must be >= 0")
+        check_seed(self.seed, "train config: seed")
 
     @property
     def warmup_steps(self) -> int:

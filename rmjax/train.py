@@ -102,6 +102,7 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.alpha < 0:
             raise ConfigError(f"alpha must be >= 0, got {self.alpha}")
+        config_lib.check_seed(self.seed, "train.seed")
 
 
 def lr_schedule(cfg: TrainConfig) -> optax.Schedule:

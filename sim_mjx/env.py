@@ -110,6 +110,8 @@ class Env:
         src_jnt = m.joint(f"{self.task.source.name}_joint").id
         self._src_qpos = int(m.jnt_qposadr[src_jnt])
         self._src_dof = int(m.jnt_dofadr[src_jnt])
+        self._pad_geoms = np.array([m.geom(f"{side}_pad").id for side in ("left", "right")])
+        self._src_geoms = np.array([m.geom(p.name).id for p in self.task.source.parts])
         self.home_q = control.solve_ik_cpu(m, HOME_EE_POS, np.eye(3), _HOME_GUESS)
         self._data0 = mjx.make_data(self.model)
 
@@ -215,9 +217,13 @@ class Env:
         """bool [B]: SIMPLER's success rule on this state (call it on the episode's last state)."""
         d = state.data
         src_vel = d.qvel[:, self._src_dof:self._src_dof + 3]
-        opening = jax.vmap(lambda dd: control.gripper_opening(dd, self.idx))(d)
         return tasks_lib.is_success(self.task, d.xpos[:, self._src_body], src_vel,
-                                    d.xpos[:, self._tgt_body], opening)
+                                    d.xpos[:, self._tgt_body], ~self.held(state))
+
+    def held(self, state: EnvState) -> jax.Array:
+        """bool [B]: a finger pad touches the source (contacts from the state's last forward pass)."""
+        c = state.data._impl.contact  # MJX's own accessor: `Data.contact` is deprecated
+        return tasks_lib.pads_touch_source(c.geom1, c.geom2, c.dist, self._pad_geoms, self._src_geoms)
 
     def render(self, state: EnvState) -> jax.Array:
         """images uint8 `[B, H, W, 3]` from the "primary" camera, by the JAX ray-caster."""

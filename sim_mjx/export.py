@@ -85,5 +85,8 @@ def export_demos(tasks: Sequence[str], episodes: int, out: str, image_size: int 
         splits["val"] += got[episodes:]
     if not val_episodes:
         del splits["val"]
+    for eps in splits.values():  # ids numbered per split, across tasks: unique within each
+        for i, ep in enumerate(eps):
+            ep["episode_metadata"]["episode_id"] = np.int32(i)
     # All four Bridge views, as loaders that ask for a secondary camera expect; only image_0 is rendered.
     return write_rlds(out, splits, bridge_features((image_size, image_size), image_keys=BRIDGE_VIEWS))

@@ -128,14 +128,28 @@ def get_task(name: str) -> Task:
     raise KeyError(f"unknown task {name!r}; known: {', '.join(TASK_NAMES)}")
 
 
-def is_success(task: Task, src_pos, src_linvel, tgt_pos, gripper_open):
+def pads_touch_source(geom1, geom2, dist, pad_geoms, source_geoms):
+    """bool `[...]`: whether any contact `[..., C]` joins a finger pad to a source geom (dist < 0).
+
+    Works on MJX's contact arrays (every declared pair, inactive ones with dist > 0) and on CPU
+    MuJoCo's (the active contacts only); the pair's two geoms may come in either order.
+    """
+    pads, source = jnp.asarray(pad_geoms), jnp.asarray(source_geoms)
+    joined = ((jnp.isin(geom1, pads) & jnp.isin(geom2, source))
+              | (jnp.isin(geom1, source) & jnp.isin(geom2, pads)))
+    return jnp.any(joined & (jnp.asarray(dist) < 0.0), axis=-1)
+
+
+def is_success(task: Task, src_pos, src_linvel, tgt_pos, released):
     """SIMPLER's rule, judged on the final state of an episode. Shapes: [B, 3], [B, 3], [B, 3], [B].
 
     The source counts as placed when its centre lies within the target's xy footprint plus `margin`
     (targets keep yaw 0, so the footprint is axis-aligned), it rests on the support surface or inside
     the container (centre height within 1.5 cm of its resting height there, and more than half the
     support's height above where it would rest on the table), it has come to rest (speed < 5 cm/s),
-    and the gripper has let go (opening above half), so holding it over the target does not count.
+    and the gripper has let go (`released`: no finger pad touches it), so holding it on the target
+    does not count. Contact, not the fingers' opening, decides the last: closed fingers stop on the
+    object, at an opening that grows with its width (0.6 of full for the eggplant).
 
     The second height test is what tells "on the towel" from "on the table beside it": the towel is
     4 mm thick, well inside the 1.5 cm tolerance, and the xy margin reaches past its edge.
@@ -147,4 +161,4 @@ def is_success(task: Task, src_pos, src_linvel, tgt_pos, gripper_open):
     resting = jnp.abs(src_pos[:, 2] - (table_height + task.target.support_z)) < 0.015
     raised = src_pos[:, 2] - table_height > 0.5 * task.target.support_z
     still = jnp.linalg.norm(src_linvel, axis=-1) < 0.05
-    return inside_xy & resting & raised & still & (gripper_open > 0.5)
+    return inside_xy & resting & raised & still & jnp.asarray(released)

@@ -23,3 +23,28 @@ def test_every_help_shows_real_defaults_and_plain_text():
     assert "(default: the task's)" in seen["rmjax eval sim"].format_help()
     # A flag with a real default still shows it.
     assert "(default: 16)" in seen["rmjax eval sim"].format_help()
+
+
+def test_every_seed_flag_refuses_what_jax_would_fold_onto_another_seed():
+    """jax.random.key keeps a seed's low 32 bits (x64 off): `--seed 4294967301` would silently rerun
+    seed 5. Every command's --seed (and train.seed) takes [0, 2**32) only, and argparse exits 2."""
+    import jax
+    import numpy as np
+    import pytest
+
+    from rmjax.errors import ConfigError
+    from rmjax.train import TrainConfig
+
+    np.testing.assert_array_equal(jax.random.key_data(jax.random.key(2 ** 32 + 5)),
+                                  jax.random.key_data(jax.random.key(5)))  # the reason
+    flags = {name: next(a for a in parser._actions if "--seed" in a.option_strings)
+             for name, parser in _parsers(build_parser())
+             if any("--seed" in a.option_strings for a in parser._actions)}
+    assert {"rmjax sim demos", "rmjax prefs generate", "rmjax eval sim", "rmjax sweep scaling"} <= set(flags)
+    for name, action in flags.items():
+        assert action.type(str(2 ** 32 - 1)) == 2 ** 32 - 1, name
+        for bad in (str(2 ** 32 + 5), "-1"):
+            with pytest.raises(argparse.ArgumentTypeError, match="would repeat seed"):
+                action.type(bad)
+    with pytest.raises(ConfigError, match=r"train.seed must be in \[0, 2\*\*32\)"):
+        TrainConfig(seed=2 ** 32)

@@ -1,5 +1,6 @@
 """Clustering, groups, sharded resumable generation and the grouped loader."""
 
+import glob
 import hashlib
 import json
 import os
@@ -20,7 +21,7 @@ from data_pipeline.loader import LoaderConfig, make_loader
 from data_pipeline.rlds_writer import bridge_features, make_episode, write_rlds
 from experiments import cli
 from rmjax.actions import BRIDGE_V2_STATS
-from rmjax.errors import ConfigError
+from rmjax.errors import ConfigError, DataError
 from rmjax.samplers import RandomSampler
 
 V = 32000
@@ -128,7 +129,8 @@ def many_tuples(tmp_path_factory):
     """1,200 tuples (120 episodes x 10 steps): long enough a run to kill in the middle."""
     rng = np.random.default_rng(7)
     eps = [make_episode(images={"image_0": rng.integers(0, 255, (10, 8, 8, 3), dtype=np.uint8)},
-                        states=rng.normal(size=(10, 7)), actions=rng.normal(0, 0.01, size=(10, 7)),
+                        states=rng.normal(size=(10, 7)),
+                        actions=np.c_[rng.normal(0, 0.01, size=(10, 6)), rng.integers(0, 2, (10, 1))],
                         instruction=f"task {i % 4}") for i in range(120)]
     return write_rlds(str(tmp_path_factory.mktemp("many")), {"train": eps}, bridge_features((8, 8)))
 
@@ -250,6 +252,34 @@ def test_loader_tokens_match_the_action_vocabulary(debug_prefs):
 
 # ---- bad input -------------------------------------------------------------------------------------
 
+def _loader_on(out):
+    return make_loader(LoaderConfig(out, groups_per_batch=2, image_size=(8, 8), process_index=0, process_count=1))
+
+
+@pytest.mark.parametrize("damage, error, message", [
+    ("unfinished", ConfigError, r"is unfinished: process\(es\) 0 of 1 have not completed"),
+    ("missing", DataError, r"s00001.array_record: preference shard is missing"),
+    ("cut short", DataError, r"s00001.array_record: preference shard has \d+ bytes, \d+ were written")])
+def test_loader_refuses_an_unfinished_folder_and_damaged_shards_up_front(tmp_path, damage, error, message):
+    """Caught when the loader is made, not as a bare RuntimeError from the ArrayRecord reader an
+    epoch later (or, for an unfinished folder, never: training would use part of the data)."""
+    out = str(tmp_path / "prefs")
+    generate(_prefs_cfg(_small_dataset(str(tmp_path / "d")), groups_per_shard=8), out, 0, _random)
+    assert len(list(_loader_on(out))) == 12  # 24 groups, whole
+    mpath = shards.manifest_path(out, 0, 1)
+    second = os.path.join(out, shards.shard_name(0, 1, 1))
+    if damage == "unfinished":
+        shards.save_manifest(mpath, dict(shards.load_manifest(mpath), complete=False))
+    elif damage == "missing":
+        os.unlink(second)
+    else:
+        with open(second, "r+b") as f:
+            f.truncate(os.path.getsize(second) // 2)
+    with pytest.raises(error, match=message):
+        _loader_on(out)
+
+
+
 @pytest.mark.parametrize("flags, message", [(["--k", "1"], "k must be at least 2"),
                                             (["--k", "20", "--n", "16"], "cannot exceed n")])
 def test_bad_k_is_exit_2(bridge_debug_dir, tmp_path, capsys, flags, message):
@@ -294,13 +324,28 @@ def test_generation_with_a_trained_base_policy(bridge_debug_dir, tmp_path, capsy
     """A tiny base policy trains on the debug set, then samples the candidates of every group."""
     run = str(tmp_path / "policy")
     assert cli.main(["policy", "train", "--data-dir", bridge_debug_dir, "--out", run, "--config", "tiny",
-                     "--steps", "30", "--batch-size", "16", "--lr", "1e-3"]) == 0
+                     "--steps", "30", "--checkpoint-every", "15", "--batch-size", "16", "--lr", "1e-3"]) == 0
     trained = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert trained["final_loss"] < trained["initial_loss"]
+    # Generation starts while the run's newest checkpoint is step 15...
+    later = os.path.join(run, "checkpoints", "30")
+    os.rename(later, later + ".aside")
     out = str(tmp_path / "prefs")
-    assert cli.main(["prefs", "generate", "--data-dir", bridge_debug_dir, "--policy", run, "--n", "24", "--k", "6",
-                     "--temperature", "0.7", "--batch-size", "32", "--out", out, "--no-progress"]) == 0
+    argv = ["prefs", "generate", "--data-dir", bridge_debug_dir, "--policy", run, "--n", "24", "--k", "6",
+            "--temperature", "0.7", "--batch-size", "32", "--out", out, "--no-progress"]
+    assert cli.main(argv) == 0
     capsys.readouterr()
+    first = _digests(out)
+    assert json.load(open(os.path.join(out, "config.json")))["policy_step"] == 15
+    # ...and is interrupted; training writes step 30 before the resume, which still samples step 15.
+    os.rename(later + ".aside", later)
+    mpath = shards.manifest_path(out, 0, 1)
+    shards.save_manifest(mpath, dict(shards.load_manifest(mpath), shards=[], complete=False))
+    for path in glob.glob(os.path.join(out, "groups-*")):
+        os.unlink(path)
+    assert cli.main(argv) == 0
+    capsys.readouterr()
+    assert _digests(out) == first
     summary = summarize_prefs(out)
     groups = [shards.decode_group(r) for p in shards.shard_paths(out) for r in shards.read_records(p)]
     assert summary["complete"] and summary["groups"] == len(groups) == 250
@@ -468,6 +513,26 @@ def test_resume_on_another_device_count_is_refused(tmp_path):
         generate(cfg, out, 0, _random)
 
 
+class _NanOnce:
+    """RandomSampler's draws, with one sample of the batch's third row NaN (a policy server's bad
+    reply)."""
+
+    def __init__(self, stats):
+        self.inner = RandomSampler(stats)
+
+    def sample(self, rng, observations, instructions, n, temperature=1.0):
+        return self.inner.sample(rng, observations, instructions, n).at[2, n - 1, 3].set(jnp.nan)
+
+
+def test_a_non_finite_sample_is_refused_naming_its_step_and_nothing_is_written(tmp_path):
+    out = str(tmp_path / "prefs")
+    cfg = _prefs_cfg(_small_dataset(str(tmp_path / "d")), groups_per_shard=8, batch_size=8)
+    with pytest.raises(DataError, match=r"episode=\d+ step=\d+: the random sampler returned a non-finite "
+                                        r"action .* making groups-p00000-of-00001-s00000"):
+        generate(cfg, out, 0, _NanOnce)
+    assert shards.shard_paths(out) == []
+
+
 def test_rlds_writer_refuses_a_folder_that_holds_a_dataset_before_any_work(tmp_path):
     """A second dataset into the same folder, or into a dataset's own folder (a reader would then
     find two), is refused by `check_target`, which `sim demos` calls before simulating."""
@@ -478,4 +543,15 @@ def test_rlds_writer_refuses_a_folder_that_holds_a_dataset_before_any_work(tmp_p
         check_target(str(tmp_path / "d"))
     with pytest.raises(ConfigError, match="already holds a dataset"):
         check_target(os.path.dirname(version))  # d/bridge_dataset: its 1.0.0 holds dataset_info.json
-    check_target(str(tmp_path / "new"))  # a new folder is fine
+    check_target(str(tmp_path / "new" / "deeper"))  # a new folder is fine
+    # ...and so are outputs that could never be written, which write_rlds would meet only at the end.
+    (tmp_path / "plain").write_text("not a folder")
+    with pytest.raises(ConfigError, match="is a file, not a folder"):
+        check_target(str(tmp_path / "plain"))
+    with pytest.raises(ConfigError, match=r"cannot be made: .*plain' is a file"):
+        check_target(str(tmp_path / "plain" / "below"))
+    if os.geteuid() != 0:  # root writes anywhere
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o500)
+        with pytest.raises(ConfigError, match="is not writable"):
+            check_target(str(locked / "out"))

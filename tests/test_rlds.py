@@ -154,10 +154,14 @@ def _bad_cases(tmp_path_factory):
     nan_action[1, 4] = np.nan
     inf_state = np.zeros((2, 7), np.float32)
     inf_state[0, 2] = np.inf
+    signed_gripper = np.zeros((3, 7), np.float32)
+    signed_gripper[:, 6] = [1.0, 1.0, -1.0]  # the -1/+1 convention of other datasets
     cases = {
         "nan_action": ([ok(), episode(rng, 3, actions=nan_action), ok()], None, (1, 1, "action"), "non-finite"),
         "inf_state": ([ok(), ok(), episode(rng, 2, states=inf_state)], None, (2, 0, "observation/state"),
                       "non-finite"),
+        "signed_gripper": ([ok(), episode(rng, 3, actions=signed_gripper)], None, (1, 2, "action"),
+                           "outside Bridge's [0, 1]"),
         "empty_instruction": ([ok(), episode(rng, 2, instruction=["go", "  "])], None,
                               (1, 1, "language_instruction"), "empty instruction"),
         "empty_episode": ([ok(), make_episode(images={"image_0": np.zeros((0, 16, 16, 3), np.uint8)},
@@ -196,7 +200,7 @@ def bad(tmp_path_factory):
     return _bad_cases(tmp_path_factory)
 
 
-RECORD_CASES = ["nan_action", "inf_state", "empty_instruction", "empty_episode", "merged_episodes"]
+RECORD_CASES = ["nan_action", "inf_state", "signed_gripper", "empty_instruction", "empty_episode", "merged_episodes"]
 SPEC_CASES = ["spec_action_6", "spec_state_8", "missing_action", "missing_state", "missing_instruction", "missing_is_last",
               "missing_image"]
 

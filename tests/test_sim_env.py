@@ -94,6 +94,44 @@ def test_euler_roundtrip_and_orientation_error():
     np.testing.assert_allclose(err, [0.0, 2.5, 0.0], atol=1e-5)
 
 
+def _placed_then_gripped(task_name, fingers):
+    """CPU MuJoCo: the source set down on its target, the gripper around it closed, then `fingers`
+    ("closed": kept shut, "opened": opened again). Returns is_success and whether a pad touches it."""
+    task = tasks.get_task(task_name)
+    m = scene.build_model(task_name)
+    d = mujoco.MjData(m)
+    idx = control.ArmIndex.of(m)
+    src_jnt = m.joint(f"{task.source.name}_joint").id
+    qadr, vadr = m.jnt_qposadr[src_jnt], m.jnt_dofadr[src_jnt]
+    xy = np.array([0.30, -0.12])
+    d.mocap_pos[m.body_mocapid[m.body(task.target.name).id]] = [*xy, 0.0]
+    z = task.target.support_z + task.source.rest_z
+    d.qpos[qadr:qadr + 7] = [*xy, z, 1, 0, 0, 0]
+    q = control.solve_ik_cpu(m, [*xy, z + 0.004], np.eye(3), env_lib._HOME_GUESS)
+    d.qpos[idx.qpos] = d.ctrl[:6] = q
+    d.qpos[idx.finger_qpos] = d.ctrl[6] = scene.FINGER_OPEN
+    mujoco.mj_forward(m, d)
+    for g in ([0.0] if fingers == "closed" else [0.0, 1.0]):
+        d.ctrl[6] = float(control.finger_target(jnp.float32(g)))
+        for _ in range(400):
+            mujoco.mj_step(m, d)
+    c = d.contact
+    pads = [m.geom(f"{side}_pad").id for side in ("left", "right")]
+    held = bool(tasks.pads_touch_source(c.geom1, c.geom2, c.dist, pads,
+                                        [m.geom(p.name).id for p in task.source.parts]))
+    ok = tasks.is_success(task, d.xpos[m.body(task.source.name).id][None], d.qvel[vadr:vadr + 3][None],
+                          d.xpos[m.body(task.target.name).id][None], np.array([not held]))
+    return bool(ok[0]), held
+
+
+@pytest.mark.parametrize("task", ["put_eggplant_in_basket", "stack_green_block_on_yellow_block"])
+def test_holding_the_source_on_its_target_is_not_success(task):
+    # Closed fingers stop on the eggplant at 0.6 of their full opening, so an opening threshold
+    # called this a success; the contact between pad and source does not.
+    assert _placed_then_gripped(task, "closed") == (False, True)
+    assert _placed_then_gripped(task, "opened") == (True, False)
+
+
 def test_success_rule():
     task = tasks.get_task(TASK)
     tgt = jnp.array([[0.3, -0.1, 0.0]] * 5)
@@ -102,10 +140,10 @@ def test_success_rule():
                      [0.30, 0.00, rest_z],  # beside it
                      [0.30, -0.10, 0.10],  # above it (held)
                      [0.30, -0.10, rest_z],  # on it, but still moving
-                     [0.30, -0.10, rest_z]])  # on it, fingers closed
+                     [0.30, -0.10, rest_z]])  # on it, still held
     vel = jnp.zeros((5, 3)).at[3, 0].set(0.2)
-    opening = jnp.array([1.0, 1.0, 1.0, 1.0, 0.1])
-    assert tasks.is_success(task, src, vel, tgt, opening).tolist() == [True, False, False, False, False]
+    released = jnp.array([True, True, True, True, False])
+    assert tasks.is_success(task, src, vel, tgt, released).tolist() == [True, False, False, False, False]
 
 
 def test_success_rule_tells_the_towel_from_the_table_beside_it():
@@ -115,7 +153,7 @@ def test_success_rule_tells_the_towel_from_the_table_beside_it():
     tgt = jnp.array([[0.3, -0.1, 0.0]] * 2)
     on_towel, on_table = task.target.support_z + task.source.rest_z, task.source.rest_z
     src = jnp.array([[0.3 + 0.055, -0.1, on_towel], [0.3 + 0.068, -0.1, on_table]])
-    assert tasks.is_success(task, src, jnp.zeros((2, 3)), tgt, jnp.ones(2)).tolist() == [True, False]
+    assert tasks.is_success(task, src, jnp.zeros((2, 3)), tgt, jnp.ones(2, bool)).tolist() == [True, False]
 
 
 # ---- env -----------------------------------------------------------------------------------------
@@ -234,3 +272,5 @@ def test_grasp_is_physical_open_fingers_lift_nothing(env, state0):
     assert np.all(src[:2, 2] > 0.08), src  # held by friction, lifted with the gripper
     np.testing.assert_allclose(src[2:, 2], env.task.source.rest_z, atol=3e-3)  # left on the table
     assert np.all(np.linalg.norm(src[2:, :2] - np.asarray(src0)[2:, :2], axis=1) < 0.01)
+    # MJX's contacts tell the held carrots from the ones left behind (the success rule's "let go").
+    assert np.asarray(env.held(state)).tolist() == [True, True, False, False]

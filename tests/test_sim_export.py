@@ -31,6 +31,12 @@ def test_demos_export_and_read_back(tmp_path, capsys):
     assert cli.main(["data", "inspect", str(out), "--split", "val", "--compact", "--no-progress"]) == 0
     held = json.loads(capsys.readouterr().out)
     assert held["episodes"] == 1 and held["steps"] == 40  # the third success of the same rollouts
+    from data_pipeline.tf_cpu import tfds
+
+    builder = tfds.builder_from_directory(str(out / "bridge_dataset" / "1.0.0"))
+    ids = {split: [int(e["episode_metadata"]["episode_id"]) for e in builder.as_dataset(split=split)]
+           for split in ("train", "val")}
+    assert ids == {"train": [0, 1], "val": [0]}  # numbered per split, not continued from train
 
 
 def test_demos_bad_batch_size_is_exit_2(tmp_path, capsys):
