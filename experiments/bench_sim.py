@@ -13,7 +13,6 @@ evaluation steps many envs without MJX. Prints a markdown table; writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -23,6 +22,8 @@ import jax
 import jax.numpy as jnp
 import mujoco
 
+from experiments.help_format import int_list
+from rmjax.fileio import atomic_write_json
 
 
 def timed(fn, seconds: float) -> tuple[int, float]:
@@ -82,14 +83,13 @@ def bench_cpu_mujoco(task: str, envs: int, seconds: float, substeps: int) -> dic
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="put_carrot_on_plate")
-    p.add_argument("--batches", default="1,16,256", help="comma-separated MJX batch sizes")
+    p.add_argument("--batches", type=int_list, default="1,16,256", help="comma-separated MJX batch sizes")
     p.add_argument("--seconds", type=float, default=3.0, help="timing window per measurement")
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--cpu-envs", type=int, default=16)
     p.add_argument("--out", default="bench_sim.json")
     args = p.parse_args(argv)
-    batches = [int(b) for b in args.batches.split(",")]
-    rows = bench_mjx(args.task, batches, args.seconds, args.image_size)
+    rows = bench_mjx(args.task, args.batches, args.seconds, args.image_size)
     cpu = bench_cpu_mujoco(args.task, args.cpu_envs, args.seconds, rows[0]["substeps"])
     machine = {"backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
                "host": f"{platform.machine()}, {os.cpu_count()} cores", "mujoco": mujoco.__version__}
@@ -101,8 +101,7 @@ def main(argv=None) -> int:
     print(f"| CPU MuJoCo, {cpu['envs']} envs, 1 core | {cpu['control_steps_per_s']:.0f} | "
           f"{cpu['physics_steps_per_s']:.0f} | | 1x |")
     print(f"task {args.task}; machine: {machine}")
-    with open(args.out, "w") as f:
-        json.dump({"args": vars(args), "machine": machine, "mjx": rows, "cpu_mujoco": cpu}, f, indent=2)
+    atomic_write_json(args.out, {"args": vars(args), "machine": machine, "mjx": rows, "cpu_mujoco": cpu})
     return 0
 
 

@@ -491,7 +491,8 @@ def worker_scaling(args, sz, emit) -> dict:  # one measurement: nothing to emit 
     costs = {}
     for name, sampler in samplers.items():
         o = obs if name != "random" else {"state": obs["state"]}
-        c = compiled_cost(error_fn(sampler, stats, chunk, cfg.temperature), jax.random.key(0), o, instr, a_star)
+        key = jax.random.key(0)
+        c = compiled_cost(error_fn(sampler, stats, chunk, cfg.temperature), key, key, o, instr, a_star)
         costs[name] = {**c, "calls": calls}
     return {"tuples": cfg.tuples, "max_samples": cfg.max_samples, "samplers": list(SAMPLERS), "wall_s": wall,
             "policy": sz["policy"], "costs": costs,

@@ -26,3 +26,14 @@ def seed(text: str) -> int:
         return check_seed(int(text))
     except (ValueError, ConfigError) as e:
         raise argparse.ArgumentTypeError(str(e) if isinstance(e, ConfigError) else f"not an integer: {text!r}")
+
+
+def int_list(text: str) -> list[int]:
+    """argparse type of a comma-separated list of positive ints ("1,16,256")."""
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return values

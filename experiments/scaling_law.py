@@ -30,7 +30,7 @@ from rmjax.actions import ActionStats
 from rmjax.errors import ConfigError
 from rmjax.fileio import atomic_write_figure, atomic_write_json, atomic_write_text
 from rmjax.instructions import DEFAULT_MAX_LEN, encode_instructions
-from rmjax.samplers import Sampler
+from rmjax.samplers import GaussianSampler, Sampler
 
 SAMPLERS = ("random", "policy", "gaussian")
 
@@ -103,11 +103,20 @@ class SweepConfig:
 
 
 def error_fn(sampler: Sampler, stats: ActionStats, chunk: int, temperature: float):
-    """Jitted `(key, obs, instructions, a* [B, 7]) -> NRMSE [B, chunk]` of `chunk` fresh samples."""
+    """Jitted `(fit_key, key, obs, instructions, a* [B, 7]) -> NRMSE [B, chunk]` of `chunk` fresh samples.
+
+    `fit_key` picks the Gaussian sampler's base-policy seeds; the caller holds it fixed over a
+    state's chunks, so its samples come from one Gaussian fitted on `num_base` samples, not one
+    per chunk (which would make best-of-k at k > chunk a minimum over several fits, and the curve
+    depend on `--chunk`). Other samplers ignore it.
+    """
 
     @jax.jit
-    def draw(key, obs, instructions, a_star):
-        s = sampler.sample(key, obs, instructions, chunk, temperature)
+    def draw(fit_key, key, obs, instructions, a_star):
+        if isinstance(sampler, GaussianSampler):
+            s = sampler.draw(key, sampler.seeds(fit_key, obs, instructions, temperature), chunk)
+        else:
+            s = sampler.sample(key, obs, instructions, chunk, temperature)
         return actions.nrmse(s.astype(jnp.float32), a_star[:, None, :], stats)
 
     return draw
@@ -115,7 +124,9 @@ def error_fn(sampler: Sampler, stats: ActionStats, chunk: int, temperature: floa
 
 def sample_errors(draw, chunk: int, n: int, rng: jax.Array, obs, instructions, a_star) -> np.ndarray:
     """NRMSE `[B, n]` of n samples per state, `chunk` per call of the jitted `draw`."""
-    out = [np.asarray(draw(jax.random.fold_in(rng, i), obs, instructions, a_star)) for i in range(-(-n // chunk))]
+    fit_key = jax.random.split(rng)[0]  # one per state batch, apart from the chunks' fold_in keys
+    out = [np.asarray(draw(fit_key, jax.random.fold_in(rng, i), obs, instructions, a_star))
+           for i in range(-(-n // chunk))]
     return np.concatenate(out, axis=1)[:, :n]
 
 

@@ -48,6 +48,11 @@ def roc_auc(labels: np.ndarray, scores: np.ndarray) -> float:
 
 
 def classification(labels: np.ndarray, scores: np.ndarray) -> dict:
+    """Accuracy, precision, recall, F1 of "first is better" predicted by score > 0, and ROC-AUC.
+
+    A pair the verifier scores equal (score 0) is predicted "not better", so it counts against recall
+    but never precision; `tied_scores` says how many there were (ROC-AUC counts them half).
+    """
     pred = scores > 0
     tp, fp = int(np.sum(pred & labels)), int(np.sum(pred & ~labels))
     fn, tn = int(np.sum(~pred & labels)), int(np.sum(~pred & ~labels))
@@ -56,15 +61,19 @@ def classification(labels: np.ndarray, scores: np.ndarray) -> dict:
     recall = tp / (tp + fn) if tp + fn else float("nan")
     f1 = 2 * precision * recall / (precision + recall) if tp else 0.0
     return {"pairs": n, "accuracy": (tp + tn) / n if n else float("nan"), "precision": precision,
-            "recall": recall, "f1": f1, "roc_auc": roc_auc(labels, scores)}
+            "recall": recall, "f1": f1, "roc_auc": roc_auc(labels, scores), "tied_scores": int(np.sum(scores == 0))}
 
 
 def group_spearman(rewards: np.ndarray, nrmse: np.ndarray, valid: np.ndarray) -> float:
-    """Mean over groups (with >= 3 valid actions and varying NRMSE) of Spearman(reward, -NRMSE)."""
+    """Mean over groups (with >= 3 valid actions and varying NRMSE) of Spearman(reward, -NRMSE).
+
+    A group the verifier scores all alike counts 0 (it ranks nothing), not left out: leaving it out
+    would flatter a verifier that has collapsed on part of the data.
+    """
     values = []
     for r, e, v in zip(rewards, nrmse, valid):
-        if v.sum() >= 3 and np.ptp(e[v]) > 0 and np.ptp(r[v]) > 0:
-            values.append(spearmanr(r[v], -e[v]).statistic)
+        if v.sum() >= 3 and np.ptp(e[v]) > 0:
+            values.append(spearmanr(r[v], -e[v]).statistic if np.ptp(r[v]) > 0 else 0.0)
     return float(np.mean(values)) if values else float("nan")
 
 

@@ -112,6 +112,14 @@ class GaussianSampler:
 
     def sample(self, rng, observations, instructions, n, temperature=1.0):
         base_rng, draw_rng = jax.random.split(rng)
-        seeds = self.base.sample(base_rng, observations, instructions, self.num_base, temperature)
-        drawn = gaussian_candidates(draw_rng, seeds, n, self.diagonal)
+        return self.draw(draw_rng, self.seeds(base_rng, observations, instructions, temperature), n)
+
+    def seeds(self, rng, observations, instructions, temperature=1.0):
+        """The `num_base` base-policy samples `[B, num_base, 7]` the Gaussian is fitted on."""
+        return self.base.sample(rng, observations, instructions, self.num_base, temperature)
+
+    def draw(self, rng, seeds, n):
+        """`n` draws `[B, n, 7]` from the Gaussian fitted on `seeds`. Drawing a large n in parts from
+        the same seeds (same `seeds` rng) keeps it one Gaussian, as one `sample` call would."""
+        drawn = gaussian_candidates(rng, seeds, n, self.diagonal)
         return drawn if self.stats is None else clip_to_box(drawn, self.stats)

@@ -174,8 +174,9 @@ def measure_success(task: str, episodes: int, batch_size: int, seed: int = 0) ->
     wins, done, start = 0, 0, time.time()
     for i, lo in enumerate(range(0, episodes, batch_size)):
         n = min(batch_size, episodes - lo)
-        _, _, _, success = run_episodes(env, jax.random.fold_in(jax.random.key(seed), i), n)
-        wins, done = wins + int(np.asarray(success).sum()), done + n
+        # A short last batch runs at full size and keeps n: another size would compile again (minutes).
+        _, _, _, success = run_episodes(env, jax.random.fold_in(jax.random.key(seed), i), batch_size)
+        wins, done = wins + int(np.asarray(success)[:n].sum()), done + n
         print(f"{task}: {wins}/{done} successes ({time.time() - start:.0f} s)", flush=True)
     return wins / done
 

@@ -1,5 +1,6 @@
 """Clustering, groups, sharded resumable generation and the grouped loader."""
 
+import collections
 import glob
 import hashlib
 import json
@@ -110,10 +111,12 @@ def test_counts_equal_groups_times_pairs_minus_ties(debug_prefs):
     assert summary["complete"] and summary["groups"] == 250 and summary["shards"] == 7  # ceil(250 / 40)
     groups = [shards.decode_group(r) for p in shards.shard_paths(debug_prefs) for r in shards.read_records(p)]
     assert len(groups) == 250
-    ties = sum(preferences.comparison_counts(g["nrmse"], g["valid"])[1] for g in groups)
+    # Ties counted apart from the code under test: c equal values make c (c - 1) / 2 tied pairs.
+    ties = sum(c * (c - 1) // 2 for g in groups
+               for c in collections.Counter(g["nrmse"][g["valid"]].tolist()).values())
     pairs = sum(int(g["valid"].sum()) * (int(g["valid"].sum()) - 1) // 2 for g in groups)
     assert summary["comparisons"] == pairs - ties and summary["ties"] == ties
-    assert summary["comparisons"] <= 250 * 6
+    assert pairs > 250 * 5  # nearly every group keeps its K = 4 distinct representatives
     # Labels are NRMSE of real samples to the tuple's own expert action, in the dataset's ranges.
     from data_pipeline.loader import load_stats
 

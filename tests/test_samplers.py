@@ -44,7 +44,9 @@ def test_fit_gaussian_matches_numpy():
     for b in range(2):
         np.testing.assert_allclose(cov[b], np.cov(samples[b, :, :6], rowvar=False), rtol=1e-3, atol=1e-9)
     _, diag = fit_gaussian(jnp.asarray(samples, jnp.float32), diagonal=True)
-    assert np.allclose(np.asarray(diag)[0] - np.diag(np.diag(np.asarray(diag)[0])), 0)
+    for b in range(2):  # the per-dim standard deviations (ddof 1) on the diagonal, zeros elsewhere
+        np.testing.assert_allclose(np.asarray(diag)[b], np.diag(samples[b, :, :6].std(0, ddof=1)),
+                                   rtol=1e-4, atol=1e-9)
     with pytest.raises(ConfigError):
         fit_gaussian(jnp.zeros((1, 1, 7)))
 

@@ -2,6 +2,8 @@
 
 import json
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -88,3 +90,29 @@ def test_settings_the_fit_cannot_use_are_exit_2_before_sampling(bridge_debug_dir
     assert cli.main(["sweep", "scaling", "--data-dir", bridge_debug_dir, "--samplers", "random", flag, value,
                      "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     assert "need " in capsys.readouterr().err and not (tmp_path / "o" / "scaling.json").exists()
+
+
+class _OneActionPerCall:
+    """A base policy whose samples within a call are one random action repeated: a Gaussian fitted
+    on them has zero spread, so each of its draws is that call's action."""
+
+    def sample(self, rng, observations, instructions, n, temperature=1.0):
+        one = jax.random.uniform(rng, (observations["state"].shape[0], 1, 7), minval=-0.02, maxval=0.02)
+        return jnp.repeat(one.at[..., 6].set(1.0), n, axis=1)
+
+
+def test_gaussian_samples_drawn_in_chunks_come_from_one_fit():
+    """10 samples in chunks of 3 (4 calls): one fit on the base policy's seeds, so 10 equal errors
+    per state. Refitting per chunk (a new seed key per call) gave 4 different values, and best-of-k
+    beyond one chunk a minimum over several Gaussians."""
+    from experiments.scaling_law import error_fn, sample_errors
+    from rmjax.actions import BRIDGE_V2_STATS
+    from rmjax.samplers import GaussianSampler
+
+    sampler = GaussianSampler(_OneActionPerCall(), num_base=4)
+    draw = error_fn(sampler, BRIDGE_V2_STATS, 3, 1.0)
+    obs, instr, a_star = {"state": jnp.zeros((2, 7))}, jnp.zeros((2, 8), jnp.int32), jnp.zeros((2, 7))
+    errors = sample_errors(draw, 3, 10, jax.random.key(0), obs, instr, a_star)
+    assert errors.shape == (2, 10)
+    np.testing.assert_allclose(errors, errors[:, :1].repeat(10, axis=1), rtol=1e-6)
+    assert errors[0, 0] != errors[1, 0]  # the two states' fits differ: the check is not vacuous

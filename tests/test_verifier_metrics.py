@@ -38,6 +38,9 @@ def test_classification_by_hand():
     # pred: T F F T T -> TP 2, FN 1, FP 1, TN 1
     assert (m["precision"], m["recall"], m["accuracy"]) == (2 / 3, 2 / 3, 3 / 5)
     assert m["f1"] == pytest.approx(2 / 3)
+    # A tie (score 0) is predicted "not better": against recall, not precision, and counted.
+    tied = classification(np.array([True, False, True]), np.array([0.0, 0.0, 1.0]))
+    assert (tied["precision"], tied["recall"], tied["tied_scores"]) == (1.0, 0.5, 2)
 
 
 def test_roc_auc_equals_pair_counting():
@@ -57,6 +60,9 @@ def test_order_is_random_but_seeded():
     assert 0.3 < a.mean() < 0.7  # both classes present
 
 
-def test_spearman_skips_degenerate_groups():
-    nrmse = np.array([[0.1, 0.2, 0.3], [0.5, 0.5, 0.5]])
+def test_spearman_skips_groups_without_an_order_and_counts_flat_rewards_as_zero():
+    nrmse = np.array([[0.1, 0.2, 0.3], [0.5, 0.5, 0.5]])  # the second group has nothing to rank
     assert group_spearman(np.array([[3.0, 2.0, 1.0], [1.0, 2.0, 3.0]]), nrmse, np.ones((2, 3), bool)) == 1.0
+    # A verifier that scores a rankable group all alike gets 0 there: (1 + 0) / 2, not 1.
+    nrmse = np.array([[0.1, 0.2, 0.3], [0.3, 0.2, 0.1]])
+    assert group_spearman(np.array([[3.0, 2.0, 1.0], [7.0, 7.0, 7.0]]), nrmse, np.ones((2, 3), bool)) == 0.5
