@@ -93,7 +93,7 @@ def _group_order(prefs: str, seed: int) -> tuple[list[bytes], np.ndarray]:
     """Every record of `prefs` in one seeded random order, and each one's comparison count."""
     from data_pipeline.preferences import comparison_counts
 
-    records = [r for p in shards.shard_paths(prefs) for r in shards.read_records(p)]
+    records = [r for p in shards.loadable_shard_paths(prefs) for r in shards.read_records(p)]
     if not records:
         raise DataError(f"{prefs!r} holds no complete preference shards (run 'rmjax prefs generate' into it)")
     order = np.random.default_rng(seed).permutation(len(records))
@@ -209,6 +209,10 @@ def run_scaling(cfg: DataScalingConfig, out: str, progress: bool = True, command
         raise ConfigError(f"policy run {cfg.policy!r} does not exist")
     heldout = load_heldout(cfg.heldout, cfg.heldout_groups, cfg.seed)  # bad held-out data fails before training
     heldout_shards = [s["sha256"] for m in shards.all_manifests(cfg.heldout) for s in m["shards"]]
+    shared = set(heldout_shards) & {s["sha256"] for m in shards.all_manifests(cfg.prefs) for s in m["shards"]}
+    if shared:  # the same folder, or a copy of some of its shards: held-out groups the verifier trains on
+        raise ConfigError(f"--heldout {cfg.heldout!r} shares {len(shared)} shard(s) with --prefs {cfg.prefs!r}: "
+                          f"held-out accuracy would count training groups; generate the held-out groups apart")
     records, counts = _group_order(cfg.prefs, cfg.seed)
     os.makedirs(out, exist_ok=True)
     resolved = dataclasses.asdict(cfg)

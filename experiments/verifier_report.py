@@ -126,7 +126,7 @@ def load_heldout(path: str, max_groups: int = 0, seed: int = 0) -> HeldOut:
     if not os.path.isdir(path):
         raise ConfigError(f"held-out preference folder {path!r} does not exist")
     stats = load_stats(path)
-    paths = shards.shard_paths(path)
+    paths = shards.loadable_shard_paths(path)
     if not paths:
         raise DataError(f"{path!r} holds no complete preference shards (run 'rmjax prefs generate' into it)")
     groups = [shards.decode_group(r) for p in paths for r in shards.read_records(p)]
@@ -359,6 +359,12 @@ def run_report(cfg: ReportConfig, out: str, progress: bool = True, command: list
     splits = {"in_distribution": cfg.prefs}
     if cfg.prefs_ood:
         splits["out_of_distribution"] = cfg.prefs_ood
+    for run in cfg.verifiers:  # a verifier's accuracy on its own training groups says nothing held out
+        trained_on = (_read_config(os.path.abspath(run)).get("loader") or {}).get("prefs_dir")
+        for name, path in splits.items():
+            if trained_on and os.path.realpath(trained_on) == os.path.realpath(path):
+                raise ConfigError(f"verifier run {run!r} was trained on {path!r}, given as the {name} held-out "
+                                  f"folder: pass preferences it has not seen")
     held = {name: load_heldout(path, cfg.max_groups, cfg.seed) for name, path in splits.items()}
     policy = load_policy(cfg.policy)
     first = held["in_distribution"]

@@ -118,9 +118,11 @@ class HFTokenizer:
             raise ConfigError(f"{path} is not a valid tokenizer.json ({e}); point model.tokenizer at the file "
                               f"from the checkpoint, or use 'byte'") from None
         self.vocab_size = int(vocab_size)
-        n = self._tok.get_vocab_size(with_added_tokens=True)
+        # Its added tokens (llava-hf's <image> and <pad>, right after the text vocabulary) may lie past V:
+        # text never tokenizes to them unless it spells them out, which `encode` refuses.
+        n = self._tok.get_vocab_size(with_added_tokens=False)
         if n > self.vocab_size:
-            raise ConfigError(f"{path}: the tokenizer has {n} ids but the model's vocab_size is {self.vocab_size}")
+            raise ConfigError(f"{path}: the tokenizer has {n} text ids but the model's vocab_size is {self.vocab_size}")
         if self.vocab_size <= NUM_BINS:
             raise ConfigError(f"vocab_size must exceed the {NUM_BINS} action tokens, got {self.vocab_size}")
         self.bos_id = self._special(("<s>", "<|begin_of_text|>"), BOS_ID)

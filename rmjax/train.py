@@ -9,9 +9,10 @@ Around it, `fit` keeps a run directory that survives anything: the resolved conf
 every start (a different one is an error), orbax checkpoints hold the model, optimizer and step,
 and each process's loader position is saved beside them (`loader_states/`), so a re-run after
 `kill -9` resumes at the exact next batch and reaches the same parameters; SIGTERM saves and exits
-cleanly (every process at one agreed step under jax.distributed); a non-finite loss stops the run
-before anything is saved from it; a checkpoint that cannot be restored is reported and the one
-before it is used. Metrics go to `metrics.jsonl` and TensorBoard event files.
+cleanly (every process at one agreed step under jax.distributed); a non-finite loss or gradient stops
+the run before anything is saved from it; a checkpoint that cannot be restored is reported and the
+one before it is used (none restoring is an error, not a fresh start). Metrics go to
+`metrics.jsonl` and TensorBoard event files.
 """
 
 from __future__ import annotations
@@ -38,8 +39,8 @@ from tqdm import tqdm
 from rmjax import config as config_lib
 from rmjax.checkpoint import check_shapes, checkpoint_manager, item_metadata_tree, tree_shapes
 from rmjax.errors import ConfigError, UserError, brief
-from rmjax.fileio import (append_json_line, atomic_write_bytes, atomic_write_text, read_json, require_folder,
-                          truncate_json_lines)
+from rmjax.fileio import (append_json_line, atomic_write_bytes, atomic_write_text, read_json, read_json_lines,
+                          require_folder, truncate_json_lines)
 from rmjax.losses import grouped_margin_bradley_terry, rmse_regression
 from rmjax.sharding import batch_sharding, make_mesh, state_shardings
 
@@ -106,8 +107,12 @@ class TrainConfig:
 
 
 def lr_schedule(cfg: TrainConfig) -> optax.Schedule:
-    """Linear warm-up over `warmup_frac` of the steps, then constant."""
-    warmup = max(1, int(round(cfg.optim.warmup_frac * cfg.steps)))
+    """Linear warm-up from 0 over `warmup_frac` of the steps, then constant; no warm-up at all (the
+    first update at full lr) when that rounds to 0 steps. Indexed by updates done: the update of step
+    n (1-based) uses schedule(n - 1)."""
+    warmup = int(round(cfg.optim.warmup_frac * cfg.steps))
+    if warmup == 0:
+        return optax.constant_schedule(cfg.optim.lr)
     return optax.join_schedules([optax.linear_schedule(0.0, cfg.optim.lr, warmup),
                                  optax.constant_schedule(cfg.optim.lr)], [warmup])
 
@@ -199,7 +204,10 @@ class Run:
         meta = {**meta, "process_count": jax.process_count()}
         items = {"state": ocp.args.StandardSave(state), "meta": ocp.args.JsonSave(meta)}
         self.manager.save(step, args=ocp.args.Composite(**items), force=True)
-        self._prune_loader_states(keep=set(self.manager.all_steps()) | {step})
+        # Not `all_steps()` alone: orbax drops a rotated step from it at once, but deletes its folder
+        # only once this (asynchronous) save is committed, and until then that step is the newest
+        # complete checkpoint, which a crash now would resume from: its loader position must stay.
+        self._prune_loader_states(keep=set(checkpoint_steps(self.dir)) | set(self.manager.all_steps()) | {step})
 
     def _loader_path(self, step: int) -> str:
         return os.path.join(self.dir, "loader_states", f"{step}-process{jax.process_index()}.json")
@@ -207,21 +215,29 @@ class Run:
     def _prune_loader_states(self, keep: set[int]) -> None:
         """Remove this process's loader positions of the checkpoints orbax no longer keeps."""
         folder, mine = os.path.join(self.dir, "loader_states"), f"-process{jax.process_index()}.json"
-        for name in os.listdir(folder):
+        for name in os.listdir(folder) if os.path.isdir(folder) else ():
             step = name[:-len(mine)] if name.endswith(mine) else ""
             if step.isdigit() and int(step) not in keep:
                 os.remove(os.path.join(folder, name))
 
     def restore_latest(self, abstract_state) -> tuple[int, Any, bytes, dict] | None:
-        """The newest checkpoint that restores, with this process's loader position; unreadable
-        checkpoints are reported and skipped."""
+        """The newest checkpoint that restores, with this process's loader position (None for a run
+        with no checkpoints).
+
+        Checkpoints newer than that one are reported and moved aside. If none restores, nothing is
+        moved and it is an error: a cause that fails them all (a changed model config, too little
+        memory, a storage fault) is not damage, and starting again from step 0 would quietly throw
+        the run away."""
+        failed = []
         for step in sorted(self.manager.all_steps(), reverse=True):
             try:
                 items = {"state": ocp.args.StandardRestore(abstract_state), "meta": ocp.args.JsonRestore()}
                 restored = self.manager.restore(step, args=ocp.args.Composite(**items))
             except Exception as e:  # orbax raises many types for damaged files
-                self._move_aside(step, brief(e))
+                failed.append((step, brief(e)))
                 continue
+            for bad, why in failed:
+                self._move_aside(bad, why, step)
             meta, path = restored["meta"], self._loader_path(step)
             saved_by = meta.get("process_count", 1)
             if saved_by != jax.process_count():
@@ -234,9 +250,15 @@ class Run:
                                   f"the start: restore the file or use a new --run")
             with open(path, "rb") as f:
                 return step, restored["state"], f.read(), meta
+        if failed:
+            step, why = failed[0]
+            raise ConfigError(f"none of the {len(failed)} checkpoints in {self.dir}/checkpoints can be restored "
+                              f"(newest, {step}: {why}); nothing was moved. Fix the cause and rerun (another "
+                              f"model config? too little memory?); if they are damaged, move the checkpoints "
+                              f"folder aside to start over")
         return None
 
-    def _move_aside(self, step: int, why: str) -> None:
+    def _move_aside(self, step: int, why: str, resumed: int) -> None:
         """Move checkpoint `step` to unreadable_checkpoints/: not deleted, as a person may want to
         look at it; and out of the way of the step number, which training will reach and save again.
         Under jax.distributed every process shares the run folder and fails on the same files: one
@@ -251,11 +273,12 @@ class Run:
         self.manager.reload()
         where = f"moved to {aside}" if aside else "moved aside by process 0"
         print(f"rmjax: warning: checkpoint {step} in {self.dir} cannot be restored ({why}); {where}, "
-              f"trying the one before", file=sys.stderr)
+              f"resuming from checkpoint {resumed}", file=sys.stderr)
 
     def close(self):
         self.manager.wait_until_finished()
         self.manager.close()
+        self._prune_loader_states(keep=set(checkpoint_steps(self.dir)))
 
 
 class _StopOnSigterm:
@@ -417,6 +440,10 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
     # Every process trains; only the first writes the logs (a shared run folder would get one copy
     # of each line per process). Lines after the checkpoint we resume from are logged again.
     primary = jax.process_index() == 0
+    if start >= cfg.steps:  # a finished run: nothing to train, and no batch to read (there may be none left)
+        run.close()
+        logged = read_json_lines(run.metrics)
+        return logged[-1] if logged else {}
     if primary:
         truncate_json_lines(run.metrics, start)
     first = task.prepare(_next_batch(batches, start, cfg.steps, run))
@@ -445,10 +472,13 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
                 except BatchesRanOut as e:  # step `done` is still checked, logged and (below) saved
                     ran_out = e
             metrics = jax.device_get(metrics)
-            if not math.isfinite(float(metrics["loss"])):
+            # The gradient too: a finite loss (of the parameters before the update) with an inf
+            # gradient has already written NaN into the parameters, which must not be saved.
+            if not (math.isfinite(float(metrics["loss"])) and math.isfinite(float(metrics["grad_norm"]))):
                 kept = run.manager.latest_step()
-                raise NonFiniteLoss(f"non-finite loss ({metrics['loss']}) at step {done}; stopped without saving "
-                                    f"it, last good checkpoint: {kept if kept is not None else 'none'}")
+                raise NonFiniteLoss(f"non-finite loss ({metrics['loss']}) or gradient norm ({metrics['grad_norm']}) "
+                                    f"at step {done}; stopped without saving it, last good checkpoint: "
+                                    f"{kept if kept is not None else 'none'}")
             bar.update(1)
             last_step = done == cfg.steps or ran_out is not None  # the run's last: logged and evaluated
             evaluate_now = eval_step is not None and (done % cfg.eval_every == 0 or last_step)
@@ -457,7 +487,7 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
                 record = {"step": done, "loss": float(metrics["loss"]),
                           "pairwise_accuracy": float(metrics["pairwise_accuracy"]),
                           "pairs": int(metrics["pairs"]), "grad_norm": float(metrics["grad_norm"]),
-                          "lr": float(schedule(done)), "groups_per_s": groups_since / dt,
+                          "lr": float(schedule(step)), "groups_per_s": groups_since / dt,
                           "comparisons_per_s": float(metrics["pairs"]) * (groups_since / cfg.groups_per_batch) / dt}
                 if task.flops_per_group:
                     record["model_tflops_per_s"] = task.flops_per_group * groups_since / dt / 1e12

@@ -32,8 +32,11 @@ from rmjax.models.lora import LoRAConfig  # noqa: E402
 from rmjax.models.vit import preprocess_images  # noqa: E402
 from rmjax.prompt import BEFORE_IMAGE, SUFFIX, full_sequence_ids  # noqa: E402
 
-IMAGE_ID = 259  # above the byte tokenizer's ids, below the action ids (600 - 256 = 344)
-VOCAB = 600
+# As in llava-hf: the text vocabulary (600 ids; the tokenizer uses < 300 of them), then the image
+# token, its first added id, then filler rows up to the embedding's 640. Actions count down from the
+# image token: 344..599, text ids all, never the rows past them.
+IMAGE_ID = 600
+VOCAB = 640
 INSTRUCTIONS = ["put the eggplant in the basket", "open the drawer"]
 PROMPT_WORDS = ("USER: shows the current observation from the robot's wrist-mounted camera. The robot manipulation "
                 "arm is attempting to put the eggplant in the basket open drawer. What action should the robot take "
@@ -505,6 +508,11 @@ def test_llava_15_7b_config_is_our_preset(tmp_path):
     # The HF processor resizes and centre-crops without padding (LLaVA's own code pads): kept as configured.
     assert cfg.vit == dataclasses.replace(preset.vit, pad_to_square=False)
     assert cfg.decoder == dataclasses.replace(preset.decoder, vocab_size=32064)
+    # Actions on LLaMA's last 256 text ids, as the preset's and OpenVLA's: not on rows 32000..32063
+    # (<image>, <pad> and untrained filler), where bins 1..64 would all look alike.
+    assert cfg.action_vocab == 32000 and cfg.vocab_size == preset.vocab_size == 32000
+    ids = actions.encode(np.array([[-1.0] * 6 + [0.0], [1.0] * 6 + [1.0]]) * 0.05, cfg.vocab_size)
+    assert ids.min() >= 32000 - 256 and ids.max() < 32000
     assert cfg.lora == preset.lora and cfg.dtype == preset.dtype
     # The converted model's structure builds abstractly (7B, nothing allocated).
     assert V.count_params(V.abstract_verifier(cfg)) > 6e9

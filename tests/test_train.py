@@ -2,6 +2,7 @@
 config mismatch, and sharded == unsharded on 8 simulated devices."""
 
 import dataclasses
+import itertools
 import json
 import os
 import shutil
@@ -120,6 +121,18 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(prefs, tmp_pat
     assert logged_steps(out) == list(range(1, 13))
 
 
+def test_infinite_gradient_with_a_finite_loss_stops_before_the_update_is_saved(prefs, tmp_path):
+    """The loss is of the parameters before the update: an inf gradient there leaves it finite but
+    writes NaN into the parameters. Checking the loss alone saved those at step 6 (checkpoint_every
+    3) and stopped at step 7, naming the NaN checkpoint as the last good one."""
+    out = str(tmp_path / "run")
+    proc = run(prefs, out, 12, "--inf-grad-at", "6", "--set", "checkpoint_every=3", check=False)
+    assert proc.returncode == 2
+    assert "at step 6" in proc.stderr and "last good checkpoint: 3" in proc.stderr, proc.stderr
+    assert steps_saved(out) == [3]
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(final_params(out, 3)))
+
+
 def test_eval_runs_on_its_own_schedule(prefs, tmp_path):
     """eval_every need not be a multiple of log_every: held-out metrics at 3, 6, 9 with logs at 2, 4, ..."""
     cfg = TrainConfig(steps=9, groups_per_batch=8, log_every=2, eval_every=3, eval_batches=1, checkpoint_every=9,
@@ -176,6 +189,44 @@ def test_corrupt_checkpoint_is_reported_and_the_previous_used(prefs, reference, 
     proc = run(prefs, out, 12)
     assert "checkpoint 12" in proc.stderr and "cannot be restored" in proc.stderr
     assert_trees_equal(final_params(out, 12), final_params(reference, 12))
+
+
+def test_no_restorable_checkpoint_is_an_error_that_moves_nothing(prefs, reference, tmp_path):
+    """Every checkpoint failing is not damage to step past (another model config, too little memory,
+    a storage fault fail them all): moving them aside and training from step 0 threw the run away."""
+    out = str(tmp_path / "run")
+    shutil.copytree(reference, out)
+    saved = steps_saved(out)
+    assert len(saved) >= 2
+    for step in saved:
+        truncate_files(os.path.join(out, "checkpoints", str(step), "state"))
+    proc = run(prefs, out, 12, check=False)
+    assert proc.returncode == 2 and f"none of the {len(saved)} checkpoints" in proc.stderr, proc.stderr[-2000:]
+    assert "nothing was moved" in proc.stderr
+    assert steps_saved(out) == saved and not os.path.exists(os.path.join(out, "unreadable_checkpoints"))
+    assert logged_steps(out) == logged_steps(reference)  # the log not cut back to a fresh start
+
+
+def test_a_rotated_checkpoint_keeps_its_loader_position_until_its_folder_is_gone(tmp_path):
+    """orbax drops a rotated step from `all_steps()` when the next asynchronous save starts, but
+    deletes its folder only once that save is committed; until then it is the newest complete
+    checkpoint, which a crash would resume from. Its loader position must outlive the folder."""
+    run_dir = str(tmp_path / "run")
+    cfg = TrainConfig(keep_checkpoints=1, async_checkpoints=True)
+    one_device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    state = {"w": jax.device_put(np.zeros((1 << 20,), np.float32), one_device)}  # 4 MB: not committed at once
+    run_ = Run(run_dir, {"train": {"steps": 4}}, cfg)
+    loaders = os.path.join(run_dir, "loader_states")
+    try:
+        run_.save(2, state, b"after 2", {"step": 2})
+        run_.manager.wait_until_finished()
+        run_.save(4, state, b"after 4", {"step": 4})
+        on_disk = steps_saved(run_dir)
+        kept = sorted(int(n.split("-")[0]) for n in os.listdir(loaders))
+        assert set(on_disk) <= set(kept), (on_disk, kept)
+    finally:
+        run_.close()
+    assert steps_saved(run_dir) == [4] and os.listdir(loaders) == ["4-process0.json"]  # pruned at close
 
 
 def test_two_processes_skip_an_unreadable_checkpoint_together(tmp_path):
@@ -252,7 +303,11 @@ def test_other_config_in_existing_run_is_exit_2(prefs, reference):
 
 
 def _one_step(prefs, devices, mesh_cfg, make_task=toy_reward.task, vocab=toy_reward.V, image_size=(8, 8)):
-    cfg = TrainConfig(steps=10, groups_per_batch=8, mesh=mesh_cfg, optim=OptimConfig(lr=1e-3, warmup_frac=0.0))
+    """(parameters before, state after, metrics) of one training step at full lr. Adam's eps is 1 here:
+    its first update is otherwise lr * sign(g), and a gradient within rounding of 0 flips sign
+    between the two programs; with eps 1 the update is lr * g / (|g| + 1), as smooth as g."""
+    cfg = TrainConfig(steps=10, groups_per_batch=8, mesh=mesh_cfg,
+                      optim=OptimConfig(lr=0.1, warmup_frac=0.0, eps=1.0))
     mesh = make_mesh(*mesh_cfg.sizes(len(devices)), devices=devices)
     task = make_task()
     graphdef, state, shardings = build_state(task, cfg, mesh)
@@ -260,8 +315,79 @@ def _one_step(prefs, devices, mesh_cfg, make_task=toy_reward.task, vocab=toy_rew
                           shuffle=False, process_index=0, process_count=1)
     batch = task.prepare(next(iter(make_loader(loader))))
     step, batch_sh = make_train_step(task, cfg, graphdef, shardings, mesh, batch)
+    before = jax.device_get(nnx.to_pure_dict(state[0]))  # the step donates `state`
     new_state, metrics = step(state, {k: jax.device_put(v, batch_sh[k]) for k, v in batch.items()})
-    return new_state, jax.device_get(metrics)
+    return before, new_state, jax.device_get(metrics)
+
+
+def _assert_steps_agree(one, many, atol):
+    (before, one_state, one_m), (_, many_state, many_m) = one, many
+    for key in ("loss", "grad_norm", "pairwise_accuracy"):
+        np.testing.assert_allclose(many_m[key], one_m[key], rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(nnx.to_pure_dict(many_state)), jax.tree.leaves(nnx.to_pure_dict(one_state))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=atol)
+    moved = [np.abs(np.asarray(a) - b).max() for a, b in
+             zip(jax.tree.leaves(nnx.to_pure_dict(one_state[0])), jax.tree.leaves(before))]
+    assert max(moved) > 100 * atol  # the update moved the parameters well past the tolerance
+
+
+def test_learning_rate_schedule_by_hand_and_as_logged(prefs, tmp_path):
+    """Warm-up from 0 over round(frac * steps) updates, then constant; none at all when that rounds
+    to 0 (a `max(1, ...)` made the first update lr 0 even so). The log gives the lr its step used."""
+    from rmjax.train import lr_schedule
+
+    warm = lr_schedule(TrainConfig(steps=10, optim=OptimConfig(lr=1e-3, warmup_frac=0.2)))
+    np.testing.assert_allclose([float(warm(n)) for n in range(4)], [0.0, 5e-4, 1e-3, 1e-3])
+    flat = lr_schedule(TrainConfig(steps=10, optim=OptimConfig(lr=1e-3, warmup_frac=0.04)))
+    assert float(flat(0)) == pytest.approx(1e-3)
+    out = str(tmp_path / "run")
+    run(prefs, out, 4, "--set", "optim.warmup_frac=0.5", "--set", "checkpoint_every=4")
+    rows = [json.loads(line) for line in open(os.path.join(out, "metrics.jsonl"))]
+    np.testing.assert_allclose([r["lr"] for r in rows], [0.0, 5e-3, 1e-2, 1e-2])  # toy_train_run's lr 1e-2
+
+
+def test_held_out_accuracy_counts_every_real_pair_once_and_no_padding(prefs):
+    """`evaluate` over a one-pass, padded loader (250 groups: 31 batches of 8 and one of 2 real groups
+    + 6 filler) equals a plain count over the real groups' pairs with the same rewards."""
+    from rmjax.train import evaluate, make_eval_step
+
+    cfg = TrainConfig(steps=1, groups_per_batch=8)
+    mesh = make_mesh(1, 1, 1, devices=jax.devices()[:1])
+    task = toy_reward.task()
+    graphdef, state, shardings = build_state(task, cfg, mesh)
+    held_out = LoaderConfig(prefs, groups_per_batch=8, image_size=(8, 8), vocab_size=toy_reward.V, shuffle=False,
+                            num_epochs=1, drop_remainder=False, pad_last=True, process_index=0, process_count=1)
+    batches = list(make_loader(held_out))
+    assert len(batches) == 32 and int(batches[-1]["valid"].any(1).sum()) == 2
+    _, batch_sh = make_train_step(task, cfg, graphdef, shardings, mesh, task.prepare(batches[0]))
+    got = evaluate(make_eval_step(task, cfg, graphdef, shardings, batch_sh), state, iter(batches), task.prepare,
+                   batch_sh, 0)
+    model, _ = nnx.merge(graphdef, state)
+    pairs = correct = 0
+    for b in batches:
+        r = np.asarray(task.forward(model, task.prepare(b)))
+        for rg, e, v in zip(r, b["nrmse"], b["valid"]):
+            for i, j in itertools.combinations(np.flatnonzero(v), 2):
+                if e[i] != e[j]:
+                    pairs += 1
+                    correct += bool(rg[i] != rg[j] and (rg[i] > rg[j]) == (e[i] < e[j]))
+    assert got["eval_pairs"] == pairs and 240 * 6 <= pairs <= 250 * 6
+    np.testing.assert_allclose(got["eval_pairwise_accuracy"], correct / pairs, rtol=1e-6)
+
+
+def test_a_finished_run_rerun_trains_nothing_and_reads_no_batch(prefs, tmp_path):
+    """A finished run's rerun resumes at its last step: nothing to train, so no batch is asked for
+    (a one-pass loader of exactly `steps` batches has none left) and its last logged line comes back."""
+    loader = LoaderConfig(prefs, groups_per_batch=8, image_size=(8, 8), vocab_size=toy_reward.V, seed=1,
+                          num_epochs=1, process_index=0, process_count=1)
+    count = sum(1 for _ in make_loader(loader))
+    cfg = TrainConfig(steps=count, groups_per_batch=8, checkpoint_every=100, log_every=5, async_checkpoints=False)
+    out = str(tmp_path / "run")
+    first = fit(toy_reward.task(), cfg, out, resolved(cfg, loader=loader), lambda: iter(make_loader(loader)),
+                progress=False)
+    again = fit(toy_reward.task(), cfg, out, resolved(cfg, loader=loader), lambda: iter(make_loader(loader)),
+                progress=False)
+    assert again == first and again["step"] == count and steps_saved(out) == [count]
 
 
 def test_sharded_verifier_step_equals_one_device(prefs):
@@ -272,22 +398,17 @@ def test_sharded_verifier_step_equals_one_device(prefs):
     model_cfg = verifier_preset("tiny")
     kw = dict(make_task=lambda: verifier_task(model_cfg, 0), vocab=model_cfg.vocab_size,
               image_size=(model_cfg.vit.image_size,) * 2)
-    one_state, one = _one_step(prefs, jax.devices()[:1], MeshConfig(1, 1, 1), **kw)
-    many_state, many = _one_step(prefs, jax.devices(), MeshConfig(2, 2, 2), **kw)
-    for key in ("loss", "grad_norm", "pairwise_accuracy"):
-        np.testing.assert_allclose(many[key], one[key], rtol=1e-5)
-    for a, b in zip(jax.tree.leaves(nnx.to_pure_dict(many_state)), jax.tree.leaves(nnx.to_pure_dict(one_state))):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    one = _one_step(prefs, jax.devices()[:1], MeshConfig(1, 1, 1), **kw)
+    many = _one_step(prefs, jax.devices(), MeshConfig(2, 2, 2), **kw)
+    _assert_steps_agree(one, many, atol=1e-6)
 
 
 def test_sharded_step_equals_one_device(prefs):
     assert len(jax.devices()) == 8, "tests/conftest.py sets 8 simulated CPU devices"
-    one_state, one = _one_step(prefs, jax.devices()[:1], MeshConfig(data=1, fsdp=1, tensor=1))
-    many_state, many = _one_step(prefs, jax.devices(), MeshConfig(data=2, fsdp=2, tensor=2))
-    for key in ("loss", "grad_norm", "pairwise_accuracy"):
-        np.testing.assert_allclose(many[key], one[key], rtol=1e-5)
-    for a, b in zip(jax.tree.leaves(nnx.to_pure_dict(many_state)), jax.tree.leaves(nnx.to_pure_dict(one_state))):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    one = _one_step(prefs, jax.devices()[:1], MeshConfig(data=1, fsdp=1, tensor=1))
+    many = _one_step(prefs, jax.devices(), MeshConfig(data=2, fsdp=2, tensor=2))
+    _assert_steps_agree(one, many, atol=1e-7)
+    many_state = many[1]
     # Each parameter sits where its logical axes say (rules: vocab->tensor, embed->fsdp, mlp->tensor).
     model_state = many_state[0]
     expect = {("embed", "embedding"): P("tensor", "fsdp"), ("image", "kernel"): P(None, "fsdp"),

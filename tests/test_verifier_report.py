@@ -365,6 +365,7 @@ def _resized_verifier(d):
     ("vocab", "embed_tokens"),
     ("empty_prefs", "no complete preference shards"),
     ("missing_policy", "does not exist"),
+    ("training_groups", "was trained on"),
 ])
 def test_bad_input_is_exit_2_naming_what(fixture_dirs, case, message, capsys):
     d = fixture_dirs
@@ -375,6 +376,8 @@ def test_bad_input_is_exit_2_naming_what(fixture_dirs, case, message, capsys):
         verifier = policy
     elif case == "vocab":
         verifier = _resized_verifier(d)
+    elif case == "training_groups":  # its own training folder given as held out
+        prefs = d["prefs"]
     elif case == "empty_prefs":
         prefs = _empty_prefs(d["root"]) if not os.path.exists(d["root"] / "empty") else str(d["root"] / "empty")
     else:

@@ -1,12 +1,15 @@
 """Runs `rmjax.train.fit` on the toy reward model, as its own process (for kill/signal tests).
 
-    python tests/toy_train_run.py PREFS RUN STEPS [--nan-at N] [--sleep S] [--set key=value ...]
+    python tests/toy_train_run.py PREFS RUN STEPS [--nan-at N] [--inf-grad-at N] [--sleep S] [--set key=value ...]
 """
 
 import argparse
 import os
 import sys
 import time
+
+import jax
+import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
 
@@ -17,12 +20,23 @@ from rmjax.train import TrainConfig, fit, resolved  # noqa: E402
 import toy_reward  # noqa: E402
 
 
+@jax.custom_vjp
+def _scale_grad(x, scale):
+    """x, with its gradient multiplied by `scale` on the way back."""
+    return x
+
+
+_scale_grad.defvjp(lambda x, scale: (x, scale), lambda scale, g: (g * scale, scale * 0))
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("prefs")
     p.add_argument("run")
     p.add_argument("steps", type=int)
     p.add_argument("--nan-at", type=int, default=0, help="poison the labels of this batch (1-based)")
+    p.add_argument("--inf-grad-at", type=int, default=0,
+                   help="make the gradient of this batch (1-based) infinite, its loss finite")
     p.add_argument("--sleep", type=float, default=0.0, help="seconds per batch, to give a signal time to land")
     p.add_argument("--set", action="append", default=[])
     args = p.parse_args()
@@ -40,9 +54,13 @@ def main():
         out = base_prepare(batch)
         if count["n"] == args.nan_at:
             out["nrmse"] = out["nrmse"] * float("nan")
+        out["grad_scale"] = np.full(len(out["nrmse"]), np.inf if count["n"] == args.inf_grad_at else 1.0,
+                                    np.float32)
         return out
 
     task.prepare = prepare
+    forward = task.forward
+    task.forward = lambda m, b: _scale_grad(forward(m, b), b["grad_scale"][:, None])
     loader = LoaderConfig(args.prefs, groups_per_batch=8, image_size=(8, 8), vocab_size=toy_reward.V, seed=1,
                           num_epochs=None, process_index=0, process_count=1)
     try:

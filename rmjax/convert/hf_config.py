@@ -15,10 +15,11 @@ what differs from `CLIPVisionConfig()` / `LlamaConfig()`):
 - preprocessing: shortest-edge resize, centre crop, `do_pad` (pad to square), mean/std.
 
 The decoder's `vocab_size` is the embedding's row count (llava-1.5-hf: 32064 = LLaMA's 32000 +
-`<image>`, `<pad>` and padding to a multiple of 64), so the action tokens, the last 256 ids, are
-31808..32063. `<image>` (32000) and `<pad>` (32001) fall in that range but never occur in our ids:
-the image enters the prompt as embeddings, and `HFTokenizer.encode` refuses text that would make
-an action id.
+`<image>`, `<pad>` and filler to a multiple of 64). Rows 32000..32063 were never trained: HF's
+conversion script fills them with the mean embedding plus 0.3% noise. The action ids are therefore
+counted down from the text vocabulary's size, which llava-hf marks with the image token (its first
+added id, 32000): `action_vocab` = 32000, actions 31744..31999, the ids OpenVLA's take and the
+`llava-7b` preset's. (Counting from the rows put bins 1..64 on those filler rows, all alike.)
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import json
 import os
 from typing import Any
 
+from rmjax.actions import NUM_BINS
 from rmjax.errors import ConfigError
 from rmjax.models.decoder import DecoderConfig
 from rmjax.models.vit import CLIP_MEAN, CLIP_STD, ViTConfig
@@ -165,6 +167,14 @@ def preprocessing(pre: dict | None, image_size: int, where: str) -> dict[str, An
 
 def image_token_id(hf: dict) -> int:
     return int(hf.get("image_token_index", hf.get("image_token_id", LLAVA_DEFAULTS["image_token_index"])))
+
+
+def action_vocab(hf: dict, rows: int) -> int:
+    """The text vocabulary's size, V of the action ids: the image token's id, llava-hf's first added
+    id, when it lies inside the embedding's `rows`; else 0 (the rows: nothing is known to lie past
+    the text ids)."""
+    first_added = image_token_id(hf)
+    return first_added if NUM_BINS < first_added < rows else 0
 
 
 def projector_bias(hf: dict) -> bool:

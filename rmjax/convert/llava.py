@@ -225,7 +225,8 @@ def verifier_config(hf_dir: str, *, tokenizer: str = "auto", lora=None, dtype: s
     vit = dataclasses.replace(vit, **hf_config.preprocessing(pre, vit.image_size, pre_path))
     decoder = hf_config.decoder_config(hf, where)
     cfg = VerifierConfig(vit=vit, decoder=decoder, lora=lora, tokenizer=_resolve_tokenizer(tokenizer, hf_dir),
-                         dtype=dtype, param_dtype=param_dtype)
+                         dtype=dtype, param_dtype=param_dtype,
+                         action_vocab=hf_config.action_vocab(hf, decoder.vocab_size))
     return cfg, hf
 
 
