@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import os
 import sys
+import tempfile
 from typing import Callable, Iterator
 
 import jax
@@ -98,6 +100,7 @@ class PrefsConfig:
                             seed=self.seed, process_index=process_index, process_count=self.num_processes)
 
 
+POLICY_PIN_FILE = "policy_pin.json"  # the policy step the first process to start claimed (pin_policy_step)
 DATASET_FILE = "dataset.json"  # the input's identity (data_pipeline.stats.dataset_identity), checked on resume
 
 
@@ -115,7 +118,30 @@ def pin_policy_step(cfg: PrefsConfig, out: str) -> PrefsConfig:
             return dataclasses.replace(cfg, policy_step=int(recorded["policy_step"]))
     from rmjax.policy_io import latest_policy_step
 
-    return dataclasses.replace(cfg, policy_step=latest_policy_step(cfg.policy))
+    # Processes started together all find no config.json yet (it is written once the policy has
+    # loaded): the first to claim OUT/policy_pin.json decides for all, or a checkpoint saved between
+    # their starts would have them sample two policies into one folder.
+    require_folder(out, "--out")
+    os.makedirs(out, exist_ok=True)
+    pin = os.path.join(out, POLICY_PIN_FILE)
+    claim = {"policy": cfg.policy, "policy_step": latest_policy_step(cfg.policy)}
+    fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{POLICY_PIN_FILE}.")
+    with os.fdopen(fd, "w") as f:
+        json.dump(claim, f)
+    try:
+        os.link(tmp, pin)  # atomic, and fails where the file exists: the claim is whole or absent
+    except FileExistsError:
+        claimed = read_json(pin, "delete it and rerun")
+        if claimed.get("policy") != cfg.policy:  # left by an earlier start on another policy: no shards yet
+            os.replace(tmp, pin)
+        else:
+            claim = claimed
+    except OSError:  # a filesystem without hard links: the claim is still atomic, not exclusive
+        os.replace(tmp, pin)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return dataclasses.replace(cfg, policy_step=int(claim["policy_step"]))
 
 
 def check_config(cfg: PrefsConfig, out: str) -> bool:
@@ -249,8 +275,8 @@ def generate(cfg: PrefsConfig, out: str, process_index: int, make_sampler: Calla
              progress: bool = False) -> dict:
     """Generate (or resume) this process's shards under `out`; returns its manifest.
 
-    `make_sampler` must sample the policy checkpoint `pin_policy_step(cfg, out).policy_step` (the
-    caller pins it first, so both agree)."""
+    `make_sampler` must sample the policy checkpoint `pin_policy_step(cfg, out).policy_step`: generate
+    has pinned it before it calls `make_sampler`, so asking there gives the same step."""
     if not 0 <= process_index < cfg.num_processes:
         raise ConfigError(f"process index {process_index} is outside 0..{cfg.num_processes - 1}")
     require_folder(out, "--out")
@@ -329,7 +355,6 @@ def summarize_prefs(out: str) -> dict:
     valid = sum(s["valid_actions"] for s in entries)
     mins = [s["nrmse_min"] for s in entries if s["nrmse_min"] is not None]
     maxs = [s["nrmse_max"] for s in entries if s["nrmse_max"] is not None]
-    present = {m["process_index"] for m in manifests if m["num_processes"] == cfg["num_processes"]}
     return {
         "groups": sum(s["groups"] for s in entries),
         "comparisons": sum(s["comparisons"] for s in entries),
@@ -338,7 +363,7 @@ def summarize_prefs(out: str) -> dict:
         "k": cfg["k"], "n": cfg["n"], "sampler": cfg["sampler"], "policy": cfg["policy"],
         "shards": len(entries),
         "processes": cfg["num_processes"],
-        "complete": present == set(range(cfg["num_processes"])) and all(m["complete"] for m in manifests),
+        "complete": not shards.unfinished_processes(manifests, cfg["num_processes"]),
         "nrmse": {"mean": sum(s["nrmse_sum"] for s in entries) / valid if valid else None,
                   "min": min(mins) if mins else None, "max": max(maxs) if maxs else None},
     }

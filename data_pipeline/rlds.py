@@ -301,7 +301,7 @@ def _check_episode(steps: dict, index: int, cfg: ReaderConfig, source: str) -> E
         # Bridge's gripper action is in [0, 1] (1 open); data in -1/+1 or 0..255 would pass every
         # other check and silently skew NRMSE (a gripper range of 1), the tokens and the majority vote.
         t = int(np.argmax(outside))
-        raise DataError(f"gripper value {gripper[t]:g} at dim {NUM_NORMALIZED} is outside Bridge's [0, 1] (1 open); "
+        raise DataError(f"gripper outside Bridge's [0, 1] (1 open): {gripper[t]:g} at dim {NUM_NORMALIZED}; "
                         f"convert the dataset's gripper convention first", feature="action", step=t, **where)
     for t, image in enumerate(steps["image"]):
         # The bytes are decoded later, by the loader; a record that is no image at all is found here,

@@ -27,7 +27,7 @@ import numpy as np
 from array_record.python import array_record_module
 
 from rmjax.errors import ConfigError, DataError
-from rmjax.fileio import atomic_write_json
+from rmjax.fileio import atomic_write_json, read_json
 
 STATS_FILE = "stats.json"  # the dataset's action statistics, for tokenizing actions without the dataset
 GROUP_FIELDS = ("actions", "nrmse", "valid", "a_star", "state", "image", "instruction", "episode", "step")
@@ -153,13 +153,11 @@ def loadable_shard_paths(out: str) -> list[str]:
     ArrayRecord reader would only report as a bare RuntimeError somewhere in an epoch.
     """
     manifests = all_manifests(out)
-    if manifests:
-        count = manifests[0]["num_processes"]
-        done = {m["process_index"] for m in manifests if m["complete"] and m["num_processes"] == count}
-        if done != set(range(count)):
-            missing = ", ".join(str(p) for p in sorted(set(range(count)) - done))
-            raise ConfigError(f"{out!r} is unfinished: process(es) {missing} of {count} have not completed "
-                              f"generation; rerun 'rmjax prefs generate' with the same flags to finish it")
+    unfinished = unfinished_processes(manifests, manifests[0]["num_processes"]) if manifests else []
+    if unfinished:
+        raise ConfigError(f"{out!r} is unfinished: process(es) {', '.join(map(str, unfinished))} of "
+                          f"{manifests[0]['num_processes']} have not completed generation; rerun 'rmjax prefs "
+                          f"generate' with the same flags to finish it")
     paths = []
     for m in manifests:
         for entry in m["shards"]:
@@ -168,10 +166,33 @@ def loadable_shard_paths(out: str) -> list[str]:
             if size is None or size != entry.get("bytes", size):
                 problem = ("is missing" if size is None else
                            f"has {size} bytes, {entry['bytes']} were written (cut short or replaced)")
-                raise DataError(f"preference shard {problem}; copy the folder again or regenerate it "
-                                f"(rerun 'rmjax prefs generate' with the same flags)", source=path)
+                raise DataError(f"preference shard {path} {problem}; copy the folder again or regenerate it "
+                                f"(rerun 'rmjax prefs generate' with the same flags)")
             paths.append(path)
     return paths
+
+
+def unfinished_processes(manifests: list[dict], count: int) -> list[int]:
+    """The processes of a `count`-process generation without a complete manifest among `manifests`."""
+    done = {m["process_index"] for m in manifests if m["complete"] and m["num_processes"] == count}
+    return sorted(set(range(count)) - done)
+
+
+def training_overlap(train_dir: str, heldout_dir: str) -> str | None:
+    """How the held-out preference folder overlaps the training one, or None: the same folder, shards
+    in common (a copy), or a training folder that is a subset of it (`subset_of`, as data_scaling
+    writes). Held-out accuracy on such groups is training accuracy."""
+    if os.path.realpath(train_dir) == os.path.realpath(heldout_dir):
+        return "is the training folder itself"
+    digests = lambda d: {e["sha256"] for m in all_manifests(d) for e in m["shards"]}
+    shared = digests(train_dir) & digests(heldout_dir)
+    if shared:
+        return f"shares {len(shared)} shard(s) with the training folder {train_dir!r}"
+    config = os.path.join(train_dir, "config.json")
+    subset_of = read_json(config).get("subset_of") if os.path.isfile(config) else None
+    if subset_of and os.path.realpath(subset_of) == os.path.realpath(heldout_dir):
+        return f"holds the groups the training folder {train_dir!r} was drawn from"
+    return None
 
 
 def slice_bounds(num_items: int, index: int, count: int) -> tuple[int, int]:

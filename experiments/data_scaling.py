@@ -209,10 +209,10 @@ def run_scaling(cfg: DataScalingConfig, out: str, progress: bool = True, command
         raise ConfigError(f"policy run {cfg.policy!r} does not exist")
     heldout = load_heldout(cfg.heldout, cfg.heldout_groups, cfg.seed)  # bad held-out data fails before training
     heldout_shards = [s["sha256"] for m in shards.all_manifests(cfg.heldout) for s in m["shards"]]
-    shared = set(heldout_shards) & {s["sha256"] for m in shards.all_manifests(cfg.prefs) for s in m["shards"]}
-    if shared:  # the same folder, or a copy of some of its shards: held-out groups the verifier trains on
-        raise ConfigError(f"--heldout {cfg.heldout!r} shares {len(shared)} shard(s) with --prefs {cfg.prefs!r}: "
-                          f"held-out accuracy would count training groups; generate the held-out groups apart")
+    overlap = shards.training_overlap(cfg.prefs, cfg.heldout)
+    if overlap:
+        raise ConfigError(f"--heldout {cfg.heldout!r} {overlap} (--prefs): held-out accuracy would count "
+                          f"training groups; generate the held-out groups apart")
     records, counts = _group_order(cfg.prefs, cfg.seed)
     os.makedirs(out, exist_ok=True)
     resolved = dataclasses.asdict(cfg)

@@ -25,10 +25,12 @@ def _cmd_prefs_generate(args: argparse.Namespace) -> int:
                       batch_size=args.batch_size, kmeans_iters=args.kmeans_iters, num_processes=num_processes)
     from rmjax.policy_io import make_sampler
 
-    cfg = pin_policy_step(cfg, args.out)  # the checkpoint a resume keeps sampling, though training went on
+    # The checkpoint generate pins (and a resume keeps sampling, though training went on); asked for
+    # once generate has checked its inputs and pinned it, so a bad input leaves nothing behind.
+    step = lambda: pin_policy_step(cfg, args.out).policy_step
     # PrefsConfig records sampler "random" whenever --policy random, so the kind alone decides.
     manifest = generate(cfg, args.out, process_index,
-                        lambda stats: make_sampler(cfg.sampler, cfg.policy, stats, cfg.gaussian_base, cfg.policy_step),
+                        lambda stats: make_sampler(cfg.sampler, cfg.policy, stats, cfg.gaussian_base, step()),
                         progress=not args.no_progress and sys.stderr.isatty())
     shards = manifest["shards"]
     print(json.dumps({"out": args.out, "process": process_index, "shards": len(shards),

@@ -362,9 +362,10 @@ def run_report(cfg: ReportConfig, out: str, progress: bool = True, command: list
     for run in cfg.verifiers:  # a verifier's accuracy on its own training groups says nothing held out
         trained_on = (_read_config(os.path.abspath(run)).get("loader") or {}).get("prefs_dir")
         for name, path in splits.items():
-            if trained_on and os.path.realpath(trained_on) == os.path.realpath(path):
-                raise ConfigError(f"verifier run {run!r} was trained on {path!r}, given as the {name} held-out "
-                                  f"folder: pass preferences it has not seen")
+            overlap = shards.training_overlap(trained_on, path) if trained_on and os.path.isdir(trained_on) else None
+            if overlap:
+                raise ConfigError(f"verifier run {run!r}: the {name} held-out folder {path!r} {overlap}; "
+                                  f"pass preferences it was not trained on")
     held = {name: load_heldout(path, cfg.max_groups, cfg.seed) for name, path in splits.items()}
     policy = load_policy(cfg.policy)
     first = held["in_distribution"]

@@ -26,6 +26,10 @@ class ConfigError(UserError):
     """A configuration value is invalid; the message names the field and what is allowed."""
 
 
+class NonFiniteLoss(UserError):
+    """Training produced a non-finite loss or gradient; the run stopped before saving it."""
+
+
 class DataError(UserError):
     """A record of a dataset is malformed.
 

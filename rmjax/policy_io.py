@@ -20,10 +20,14 @@ def _checkpoint_dir(run_dir: str) -> str:
     return inner if os.path.isdir(inner) else run_dir
 
 
-def latest_policy_step(run_dir: str) -> int:
-    """The newest checkpoint step of a policy run (ConfigError when it has none)."""
+def _require_run(run_dir: str) -> None:
     if not os.path.isdir(run_dir):
         raise ConfigError(f"policy run {run_dir!r} does not exist (train one with 'rmjax policy train')")
+
+
+def latest_policy_step(run_dir: str) -> int:
+    """The newest checkpoint step of a policy run (ConfigError when it has none)."""
+    _require_run(run_dir)
     ckpt = Checkpointer(_checkpoint_dir(run_dir), create=False)
     try:
         step = ckpt.latest_step()
@@ -38,16 +42,18 @@ def load_policy(run_dir: str, step: int | None = None) -> BasePolicySampler:
     """The policy of `run_dir` at `step` (default: the latest checkpoint), ready to `sample`.
 
     The model is rebuilt from the config saved with the checkpoint, and every parameter's shape
-    is checked against it; a run without checkpoints, a checkpoint of another kind, or shapes
-    that do not match the saved config raise `ConfigError`.
+    is checked against it; a run without checkpoints or without `step`, a checkpoint of another
+    kind, or shapes that do not match the saved config raise `ConfigError`.
     """
-    if not os.path.isdir(run_dir):
-        raise ConfigError(f"policy run directory {run_dir!r} does not exist")
+    _require_run(run_dir)
+    step = latest_policy_step(run_dir) if step is None else step
     folder = _checkpoint_dir(run_dir)
     ckpt = Checkpointer(folder, create=False)
     try:
-        if ckpt.latest_step() is None:
-            raise ConfigError(f"{run_dir!r} holds no policy checkpoint (train one with 'rmjax policy train')")
+        if step not in ckpt.all_steps():  # e.g. a preference folder's pinned step, rotated out since
+            raise ConfigError(f"policy run {run_dir!r} has no checkpoint of step {step} (it has "
+                              f"{ckpt.all_steps()}); preferences pinned to it cannot resume: use a new --out "
+                              f"(with --policy-step one of those, or the latest)")
         meta = ckpt.meta(step)
         if meta.get("kind") != "base_policy" or "policy" not in meta or "stats" not in meta:
             raise ConfigError(f"the checkpoint in {folder!r} is not a base policy (kind {meta.get('kind')!r})")

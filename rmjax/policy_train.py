@@ -38,7 +38,7 @@ from tqdm.auto import tqdm
 from rmjax.actions import ActionStats
 from rmjax.checkpoint import Checkpointer
 from rmjax.config import check_seed
-from rmjax.errors import ConfigError
+from rmjax.errors import ConfigError, NonFiniteLoss
 from rmjax.fileio import (append_json_line, atomic_write_figure, atomic_write_json, read_json, read_json_lines,
                           require_folder, truncate_json_lines)
 from rmjax.models.policy import Policy, PolicyConfig, count_params
@@ -268,6 +268,17 @@ def train(run_dir: str, policy: PolicyConfig, cfg: TrainConfig, batches: Iterato
     bar = tqdm(total=cfg.steps, initial=start, disable=not progress, desc="policy train", unit="step",
                dynamic_ncols=True)
     t0 = time.perf_counter()
+    # Every step's loss and gradient norm finite since the last check, kept on the device (no sync
+    # per step) and checked before each log line and save: a NaN update must never be saved.
+    finite, checked_at = jnp.array(True), start
+
+    def check(done):
+        nonlocal finite, checked_at
+        if not bool(finite):
+            raise NonFiniteLoss(f"non-finite loss or gradient norm in steps {checked_at + 1}..{done}; stopped "
+                                f"without saving them, last good checkpoint: {ckpt.latest_step() or 'none'}")
+        checked_at = done
+
     try:
         for step in range(start, cfg.steps):
             try:
@@ -279,8 +290,10 @@ def train(run_dir: str, policy: PolicyConfig, cfg: TrainConfig, batches: Iterato
                 _check_batch(batch)
             state, metrics = train_step(graphdef, state, {k: jnp.asarray(batch[k]) for k in BATCH_KEYS})
             window.append(metrics)
+            finite = finite & jnp.isfinite(metrics["loss"]) & jnp.isfinite(metrics["grad_norm"])
             done = step + 1
             if done % cfg.log_every == 0 or done == cfg.steps:
+                check(done)
                 mean = jax.device_get(jax.tree.map(lambda *xs: jnp.mean(jnp.stack(xs), axis=0), *window))
                 row = {"step": done, "loss": float(mean["loss"]), "accuracy": float(mean["accuracy"]),
                        "grad_norm": float(mean["grad_norm"]), "lr": float(schedule(step)),
@@ -291,6 +304,7 @@ def train(run_dir: str, policy: PolicyConfig, cfg: TrainConfig, batches: Iterato
                 bar.set_postfix(loss=f"{row['loss']:.3f}")
             bar.update(1)
             if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+                check(done)
                 save(done, state, window)
     finally:
         bar.close()

@@ -127,6 +127,11 @@ class HFTokenizer:
             raise ConfigError(f"vocab_size must exceed the {NUM_BINS} action tokens, got {self.vocab_size}")
         self.bos_id = self._special(("<s>", "<|begin_of_text|>"), BOS_ID)
         self.eos_id = self._special(("</s>", "<|end_of_text|>"), EOS_ID)
+        first_action = self.vocab_size - NUM_BINS
+        clash = [name for name, i in (("BOS", self.bos_id), ("EOS", self.eos_id)) if first_action <= i < self.vocab_size]
+        if clash:  # e.g. a LLaMA-3 tokenizer, whose special tokens follow its text ids, with V past them
+            raise ConfigError(f"{path}: {' and '.join(clash)} fall among the action ids {first_action}.."
+                              f"{self.vocab_size - 1}; set model.action_vocab to the text vocabulary's size")
 
     def _special(self, names, default):
         for name in names:

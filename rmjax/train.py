@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 from rmjax import config as config_lib
 from rmjax.checkpoint import check_shapes, checkpoint_manager, item_metadata_tree, tree_shapes
-from rmjax.errors import ConfigError, UserError, brief
+from rmjax.errors import ConfigError, NonFiniteLoss, UserError, brief
 from rmjax.fileio import (append_json_line, atomic_write_bytes, atomic_write_text, read_json, read_json_lines,
                           require_folder, truncate_json_lines)
 from rmjax.losses import grouped_margin_bradley_terry, rmse_regression
@@ -149,10 +149,6 @@ class Task:
     flops_per_group: float | None = None  # forward+backward FLOPs of one group, for MFU
 
 
-class NonFiniteLoss(UserError):
-    pass
-
-
 class _TensorBoard:
     """Scalars to TensorBoard event files, without TensorFlow."""
 
@@ -185,8 +181,10 @@ class Run:
         path = os.path.join(self.dir, "config.json")
         if os.path.exists(path):
             existing = read_json(path, "restore it or use a new --run")
-            if existing != resolved:
-                diff = _diff(existing, resolved)
+            # A key absent there reads as None: a run from before a field existed (with a None
+            # default) resumes; the file is rewritten with the field below.
+            diff = _diff(existing, resolved)
+            if diff:
                 raise ConfigError(f"run {run_dir} was started with another config ({diff}); use a new --run "
                                   f"or the same flags to resume")
         os.makedirs(self.dir, exist_ok=True)
@@ -236,8 +234,6 @@ class Run:
             except Exception as e:  # orbax raises many types for damaged files
                 failed.append((step, brief(e)))
                 continue
-            for bad, why in failed:
-                self._move_aside(bad, why, step)
             meta, path = restored["meta"], self._loader_path(step)
             saved_by = meta.get("process_count", 1)
             if saved_by != jax.process_count():
@@ -249,7 +245,10 @@ class Run:
                                   f"{jax.process_index()} ({path} is missing); resuming would replay the data from "
                                   f"the start: restore the file or use a new --run")
             with open(path, "rb") as f:
-                return step, restored["state"], f.read(), meta
+                loader_state = f.read()
+            for bad, why in failed:  # only once this one resumes: a refusal above leaves them all in place
+                self._move_aside(bad, why, step)
+            return step, restored["state"], loader_state, meta
         if failed:
             step, why = failed[0]
             raise ConfigError(f"none of the {len(failed)} checkpoints in {self.dir}/checkpoints can be restored "

@@ -86,5 +86,5 @@ def test_bad_input_is_exit_2(tmp_path, capsys):
     assert "--heldout-groups must be >= 0" in capsys.readouterr().err
     # Held-out groups the verifier would train on: the same folder (or a copy of its shards).
     assert data_scaling.main(["--prefs", prefs, "--heldout", prefs, "--out", str(tmp_path / "o")]) == 2
-    assert "shares 1 shard(s) with --prefs" in capsys.readouterr().err
+    assert "is the training folder itself (--prefs)" in capsys.readouterr().err
     assert not np.any([os.path.exists(tmp_path / "o" / "data_scaling.json")])

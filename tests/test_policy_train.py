@@ -154,6 +154,22 @@ def random_batches(seed, stop_after=None):
                "action_bins": rng.integers(1, 257, (BATCH, 7)).astype(np.int32)}
 
 
+def test_a_non_finite_step_stops_before_it_is_logged_or_saved(tmp_path):
+    """A NaN state at step 35 (say a plug-in data source's) poisons the update: the run stops at its
+    next log line (step 40) with exit 2's error, keeping checkpoint 30 and nothing after it."""
+    from rmjax.errors import NonFiniteLoss
+
+    def poisoned():
+        for k, batch in enumerate(random_batches(0)):
+            yield dict(batch, state=batch["state"] * np.nan) if k == 34 else batch
+
+    run = str(tmp_path / "run")
+    with pytest.raises(NonFiniteLoss, match=r"steps 31..40; stopped without saving them, last good checkpoint: 30"):
+        T.train(run, P.preset("tiny", use_state=True), TRAIN_CFG, poisoned(), BRIDGE_V2_STATS, progress=False)
+    assert sorted(int(d) for d in os.listdir(os.path.join(run, "checkpoints")) if d.isdigit()) == [30]
+    assert [r["step"] for r in T.read_metrics(run)] == [10, 20, 30]
+
+
 def test_resume_continues_the_step_count(tmp_path):
     run = str(tmp_path / "run")
     policy = P.preset("tiny")

@@ -261,8 +261,8 @@ def _loader_on(out):
 
 @pytest.mark.parametrize("damage, error, message", [
     ("unfinished", ConfigError, r"is unfinished: process\(es\) 0 of 1 have not completed"),
-    ("missing", DataError, r"s00001.array_record: preference shard is missing"),
-    ("cut short", DataError, r"s00001.array_record: preference shard has \d+ bytes, \d+ were written")])
+    ("missing", DataError, r"preference shard \S+s00001.array_record is missing"),
+    ("cut short", DataError, r"preference shard \S+s00001.array_record has \d+ bytes, \d+ were written")])
 def test_loader_refuses_an_unfinished_folder_and_damaged_shards_up_front(tmp_path, damage, error, message):
     """Caught when the loader is made, not as a bare RuntimeError from the ArrayRecord reader an
     epoch later (or, for an unfinished folder, never: training would use part of the data)."""
@@ -332,6 +332,16 @@ def test_generation_with_a_trained_base_policy(bridge_debug_dir, tmp_path, capsy
     assert trained["final_loss"] < trained["initial_loss"]
     # Generation starts while the run's newest checkpoint is step 15...
     later = os.path.join(run, "checkpoints", "30")
+    os.rename(later, later + ".aside")
+    # (Processes that start together pin one step: the first to claim it decides, though step 30
+    # is saved before the second asks; a new folder pins the newest.)
+    from data_pipeline.generate import pin_policy_step
+
+    together = str(tmp_path / "together")
+    assert pin_policy_step(PrefsConfig(data_dir=bridge_debug_dir, policy=run), together).policy_step == 15
+    os.rename(later + ".aside", later)
+    assert pin_policy_step(PrefsConfig(data_dir=bridge_debug_dir, policy=run), together).policy_step == 15
+    assert pin_policy_step(PrefsConfig(data_dir=bridge_debug_dir, policy=run), str(tmp_path / "new")).policy_step == 30
     os.rename(later, later + ".aside")
     out = str(tmp_path / "prefs")
     argv = ["prefs", "generate", "--data-dir", bridge_debug_dir, "--policy", run, "--n", "24", "--k", "6",
@@ -534,6 +544,19 @@ def test_a_non_finite_sample_is_refused_naming_its_step_and_nothing_is_written(t
                                         r"action .* making groups-p00000-of-00001-s00000"):
         generate(cfg, out, 0, _NanOnce)
     assert shards.shard_paths(out) == []
+
+
+def test_training_overlap_finds_the_folder_its_copies_and_what_a_subset_was_drawn_from(debug_prefs, tmp_path):
+    copy, subset, other = (str(tmp_path / n) for n in ("copy", "subset", "other"))
+    shutil.copytree(debug_prefs, copy)
+    os.makedirs(subset)
+    with open(os.path.join(subset, "config.json"), "w") as f:
+        json.dump({"subset_of": debug_prefs}, f)
+    generate(_prefs_cfg(_small_dataset(str(tmp_path / "d")), groups_per_shard=8), other, 0, _random)
+    assert shards.training_overlap(debug_prefs, debug_prefs) == "is the training folder itself"
+    assert shards.training_overlap(copy, debug_prefs).startswith("shares 7 shard(s)")
+    assert shards.training_overlap(subset, debug_prefs).startswith("holds the groups the training folder")
+    assert shards.training_overlap(other, debug_prefs) is None and shards.training_overlap(debug_prefs, other) is None
 
 
 def test_rlds_writer_refuses_a_folder_that_holds_a_dataset_before_any_work(tmp_path):

@@ -91,6 +91,29 @@ def test_hf_tokenizer_json(tmp_path):
         tok_lib.load_tokenizer(str(path), 600)
 
 
+def test_hf_tokenizer_added_tokens_past_v_are_allowed_but_not_bos_or_eos_among_actions(tmp_path):
+    """llava-hf adds <image> and <pad> right after LLaMA's text ids, past V: allowed (text never
+    makes them unless it spells them out, which encode refuses). A LLaMA-3-like tokenizer, whose
+    BOS/EOS follow its text ids, with V counted past them would put them among the actions: refused."""
+    tokenizers = pytest.importorskip("tokenizers")
+    words = {"<unk>": 0, **{f"w{i}": i for i in range(3, 300)}}
+    for specials, v, ok in (({"<s>": 1, "</s>": 2}, 300, True),
+                            ({"<|begin_of_text|>": 300, "<|end_of_text|>": 301}, 302, False)):
+        tk = tokenizers.Tokenizer(tokenizers.models.WordLevel({**words, **specials}, unk_token="<unk>"))
+        tk.pre_tokenizer = tokenizers.pre_tokenizers.Whitespace()
+        tk.add_special_tokens(["<image>"] if ok else [])
+        path = tmp_path / f"{ok}.json"
+        tk.save(str(path))
+        if ok:  # 301 ids with <image>, V = 300: loads; text ids among the actions are still refused
+            tok = tok_lib.load_tokenizer(str(path), v)
+            assert tok.encode("w3 w4", bos=True) == [1, 3, 4]
+            with pytest.raises(DataError, match="tokenizes to action ids"):
+                tok.encode("w1 w299")
+        else:
+            with pytest.raises(ConfigError, match="BOS and EOS fall among the action ids 46..301"):
+                tok_lib.load_tokenizer(str(path), v)
+
+
 # ---------------------------------------------------------------------------------------------
 # Prompt
 

@@ -207,6 +207,26 @@ def test_no_restorable_checkpoint_is_an_error_that_moves_nothing(prefs, referenc
     assert logged_steps(out) == logged_steps(reference)  # the log not cut back to a fresh start
 
 
+def test_a_run_from_before_a_config_field_existed_resumes(tmp_path):
+    """A verifier run started before `model.action_vocab` existed (its default None) resumes; a
+    field the run did set otherwise is still a different config."""
+    from rmjax.models.verifier import verifier_preset
+
+    cfg = TrainConfig(async_checkpoints=False)
+    now = resolved(cfg, model=verifier_preset("tiny"))
+    assert now["model"]["action_vocab"] is None
+    old = json.loads(json.dumps(now))
+    del old["model"]["action_vocab"]
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text(json.dumps(old))
+    Run(str(run_dir), now, cfg).close()
+    assert json.loads((run_dir / "config.json").read_text())["model"]["action_vocab"] is None  # rewritten
+    other = resolved(cfg, model=dataclasses.replace(verifier_preset("tiny"), action_vocab=600))
+    with pytest.raises(ConfigError, match="model.action_vocab: None there vs 600 now"):
+        Run(str(run_dir), other, cfg)
+
+
 def test_a_rotated_checkpoint_keeps_its_loader_position_until_its_folder_is_gone(tmp_path):
     """orbax drops a rotated step from `all_steps()` when the next asynchronous save starts, but
     deletes its folder only once that save is committed; until then it is the newest complete

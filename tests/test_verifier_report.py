@@ -365,7 +365,7 @@ def _resized_verifier(d):
     ("vocab", "embed_tokens"),
     ("empty_prefs", "no complete preference shards"),
     ("missing_policy", "does not exist"),
-    ("training_groups", "was trained on"),
+    ("training_groups", "is the training folder itself; pass preferences it was not trained on"),
 ])
 def test_bad_input_is_exit_2_naming_what(fixture_dirs, case, message, capsys):
     d = fixture_dirs

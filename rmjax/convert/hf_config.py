@@ -169,12 +169,12 @@ def image_token_id(hf: dict) -> int:
     return int(hf.get("image_token_index", hf.get("image_token_id", LLAVA_DEFAULTS["image_token_index"])))
 
 
-def action_vocab(hf: dict, rows: int) -> int:
+def action_vocab(hf: dict, rows: int) -> int | None:
     """The text vocabulary's size, V of the action ids: the image token's id, llava-hf's first added
-    id, when it lies inside the embedding's `rows`; else 0 (the rows: nothing is known to lie past
-    the text ids)."""
+    id, when it lies inside the embedding's `rows`; else None (the rows: nothing is known to lie
+    past the text ids). `HFTokenizer` refuses a V that would put BOS or EOS among the actions."""
     first_added = image_token_id(hf)
-    return first_added if NUM_BINS < first_added < rows else 0
+    return first_added if NUM_BINS < first_added < rows else None
 
 
 def projector_bias(hf: dict) -> bool:

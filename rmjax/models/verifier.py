@@ -53,7 +53,7 @@ class VerifierConfig:
     "einsum" (scores materialized; any device), "xla" or "cudnn" (`jax.nn.dot_product_attention`; "cudnn" is
     fused flash attention, NVIDIA GPUs only, bf16/fp16 compute).
     `action_vocab`: V of the action ids `V - d` (bin d in 1..256), the text vocabulary's size, so that
-    actions take its last 256 ids as OpenVLA's do; 0 means the embedding's row count
+    actions take its last 256 ids as OpenVLA's do; None means the embedding's row count
     (`decoder.vocab_size`). llava-hf pads LLaMA's 32,000 ids with <image>, <pad> and untrained filler
     to 32,064 rows: actions on those rows would all look alike, so `rmjax convert llava` sets 32000.
     """
@@ -66,7 +66,7 @@ class VerifierConfig:
     param_dtype: str = "float32"
     remat: bool = False
     attention: str = "einsum"
-    action_vocab: int = 0
+    action_vocab: int | None = None
 
     def __post_init__(self):
         for name, kind in (("vit", ViTConfig), ("decoder", DecoderConfig)):
@@ -89,8 +89,8 @@ class VerifierConfig:
                               f">= {tok_lib.MIN_VOCAB} ({tok_lib.NUM_TEXT_IDS} text ids + {NUM_BINS} action ids)")
         if v <= NUM_BINS:
             raise ConfigError(f"verifier config: decoder.vocab_size must exceed the {NUM_BINS} action tokens, got {v}")
-        if self.action_vocab and not NUM_BINS < self.action_vocab <= v:
-            raise ConfigError(f"verifier config: action_vocab must be 0 (the embedding's {v} rows) or in "
+        if self.action_vocab is not None and not NUM_BINS < self.action_vocab <= v:
+            raise ConfigError(f"verifier config: action_vocab must be none (the embedding's {v} rows) or in "
                               f"{NUM_BINS + 1}..{v}, got {self.action_vocab}")
         if self.tokenizer == tok_lib.BUILTIN and self.vocab_size < tok_lib.MIN_VOCAB:
             raise ConfigError(f"verifier config: action_vocab {self.action_vocab} is too small for the byte "
