@@ -155,8 +155,8 @@ def index(out: str, cfg: DemoConfig, times: dict, numbers: dict, commands: list[
         lines.append(f"| {name} | {times.get(name, 'skipped')} | {link} | `rmjax {' '.join(argv)}` |")
     lines += ["", "Plots: ![loss](policy/loss.png) ![scaling](scaling/scaling.png) ![selection](report/selection.png) "
               "![success](eval/success.png)", "",
-              "## How this was produced", "", f"Demo config: `{json.dumps(dataclasses.asdict(cfg))}`", "",
-              provenance_markdown(provenance())]
+              provenance_markdown(provenance(), heading="## How this was produced"),
+              f"Demo config: `{json.dumps(dataclasses.asdict(cfg))}`"]
     return "\n".join(lines) + "\n"
 
 
