@@ -16,6 +16,7 @@ from typing import Iterator, Sequence
 import jax
 import numpy as np
 
+from rmjax.config import SEED_LIMIT
 from rmjax.errors import ConfigError, DataError
 from data_pipeline.rlds_writer import BRIDGE_VIEWS, bridge_features, check_target, make_episode, write_rlds
 from sim_mjx import expert as expert_lib
@@ -74,7 +75,7 @@ def export_demos(tasks: Sequence[str], episodes: int, out: str, image_size: int 
     if episodes < 1 or val_episodes < 0 or image_size < 8 or batch_size < 1:
         raise ConfigError(f"need episodes >= 1, val episodes >= 0, image_size >= 8 and batch_size >= 1, got "
                           f"{episodes}, {val_episodes}, {image_size} and {batch_size}")
-    if seed + 1000 * (len(tasks) - 1) >= 2 ** 32:  # task i's episodes use seed + 1000 i
+    if seed + 1000 * (len(tasks) - 1) >= SEED_LIMIT:  # task i's episodes use seed + 1000 i
         raise ConfigError(f"seed {seed} is too large for {len(tasks)} tasks: each uses seed + 1000 x its index, "
                           f"which must stay below 2**32")
     check_target(out)  # before minutes of simulating, not after
