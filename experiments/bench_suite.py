@@ -95,6 +95,10 @@ from rmjax.fileio import atomic_write_bytes, atomic_write_text  # noqa: E402
 HERE = os.path.join(ROOT, "experiments")
 PATHS = ("score", "train", "train_lora", "sim", "scaling", "prefs", "latency")
 RESERVE_S = 45.0  # seconds of --budget kept for each job still to come (a peer, the next path)
+# Jobs that cannot finish in RESERVE_S at paper scale, so are not started with less than this left:
+# each builds llava-7b (scoring: also in fp32 for its check) and compiles several of its programs.
+# Estimates, not measurements (BENCHMARKS.md: about 380 s for the score path with its peer).
+MIN_JOB_S = {"score": 240.0, "train_lora": 240.0}
 
 # Vendor figures (dense, no sparsity). fp32 = non-tensor-core FMA throughput.
 PEAKS = {
@@ -279,10 +283,13 @@ def worker_train(args, sz, emit) -> dict:
                 "params": count_params(abstract), "trainable": count_params(abstract, trainable_filter(cfg.lora)),
                 "prefix_tokens": prefix, "suffix_tokens": suffix}
         # The decoder's attention alone at the grouped step's shapes, forward + backward, for every
-        # implementation this device has (a cuDNN refusal shows here in seconds, before a model is
-        # compiled), each checked against the einsum one. Cheap, so --no-attribution keeps it.
+        # implementation this device has, each checked against the einsum one. Cheap, so
+        # --no-attribution keeps it. cuDNN goes first only when the rows use it (a refusal then shows
+        # in seconds, before a model is compiled); otherwise it is a side figure, timed after the
+        # rows, so that a driver crash in it cannot cost them.
         calls = bench_train.attention_calls(cfg, sz["groups"], sz["k"], prefix, suffix, "grouped")
-        impls = ("einsum", "einsum-autodiff") + (("cudnn",) if gpu and cfg.dtype == "bfloat16" else ())
+        side = ("cudnn",) if gpu and cfg.dtype == "bfloat16" and cfg.attention != "cudnn" else ()
+        impls = ("einsum", "einsum-autodiff") + (("cudnn",) if gpu and cfg.attention == "cudnn" else ())
         attention_alone = bench_train.time_attention(cfg, calls, impls)
         print(f"train {preset} r={rank} attention alone: {json.dumps(attention_alone)}", file=sys.stderr)
         refused = attention_alone.get(cfg.attention, {}).get("error")
@@ -323,6 +330,12 @@ def worker_train(args, sz, emit) -> dict:
                 rows.append(row)
                 emit({"rows": rows})
                 break
+        if side:  # the grouped row holds `attention_alone`: it gains the side figure
+            attention_alone.update({i: r for i, r in bench_train.time_attention(cfg, calls, ("einsum",) + side).items()
+                                    if i in side})
+            print(f"train {preset} r={rank} attention alone, after the rows: "
+                  f"{json.dumps({i: attention_alone[i] for i in side})}", file=sys.stderr)
+            emit({"rows": rows})
     return {"rows": rows}
 
 
@@ -358,12 +371,12 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, gemm_dtype, prefix
 
 def worker_sim(args, sz, emit) -> dict:
     import jax
-    from mujoco import mjx
 
     from experiments.bench_sim import bench_mjx
     from sim_mjx import render as render_lib
     from sim_mjx import scene
     from sim_mjx.env import make_env, physics_jit
+    from sim_mjx.mjx_import import mjx
 
     env = make_env(args.task)
     spec = render_lib.make_spec(env.mj_model, scene.CAMERA_NAME, 64, 64)
@@ -374,7 +387,8 @@ def worker_sim(args, sz, emit) -> dict:
         try:
             rows = bench_mjx(args.task, [b], sz["sim_seconds"], 64)
             # Floors: one physics step (mjx.step over the batch) and one render, costed by XLA.
-            data = env.jit.reset(jax.random.key(0), b).data  # bench_mjx compiled it for this batch
+            # Another Env than bench_mjx's, so reset compiles again (the persistent cache has it).
+            data = env.jit.reset(jax.random.key(0), b).data
             physics = compiled_cost(physics_jit(jax.vmap(lambda d: mjx.step(env.model, d))), data)
             frames = compiled_cost(draw, data.geom_xpos, data.geom_xmat, cam(data.cam_xpos), cam(data.cam_xmat))
             runs.append({"mjx": rows, "batch": b, "substeps": rows[0]["substeps"], "physics_step_cost": physics,
@@ -586,10 +600,13 @@ def recover_cut_off(bench: dict, args, only: list[str], raw: str) -> None:
     its hard time limit mid-job (the suite saves bench.json after each job; a worker writes its
     raw file after each row). Taken in, marked as recovered, so `--rebuild` tables what they measured."""
     sz = bench.get("sizes") or sizes(args.quick, args.groups)
-    # Only files written since the last call began: an older call's leftovers are not this table's.
-    since = calendar.timegm(time.strptime(bench["date"], "%Y-%m-%d %H:%M UTC")) - 60 if "date" in bench else 0
     for path in only:
+        had = path in bench["paths"]
         entry = bench["paths"].setdefault(path, {"jobs": {}})
+        # Only files written since this path's own call began (a later call's --only other paths
+        # leaves it alone): an older call's leftovers are not this table's.
+        date = entry.get("date", bench.get("date"))
+        since = calendar.timegm(time.strptime(date, "%Y-%m-%d %H:%M UTC")) - 60 if date else 0
         for name, cmd in jobs(path, args, sz, raw):
             file = os.path.join(raw, f"{name}.json")
             if "result" in entry["jobs"].get(name, {}) or not os.path.exists(file) or os.path.getmtime(file) < since:
@@ -603,7 +620,7 @@ def recover_cut_off(bench: dict, args, only: list[str], raw: str) -> None:
             entry["jobs"][name] = {"command": " ".join(cmd), "result": result,
                                    "error": "recovered from raw/ after the call was cut off (partial)"}
             print(f"[suite] {path}: {name} recovered from {file}", file=sys.stderr)
-        if not entry["jobs"]:
+        if not entry["jobs"] and not had:
             del bench["paths"][path]
 
 
@@ -618,20 +635,26 @@ def run_job(name: str, cmd: list[str], out: str, timeout: float | None, tick=Non
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with open(log, "w") as f:
         proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
-        while True:
-            left = None if timeout is None else timeout - (time.perf_counter() - t0)
-            try:
-                status["rc"] = proc.wait(timeout=every if left is None else max(0.0, min(every, left)))
-                break
-            except subprocess.TimeoutExpired:
-                if left is not None and left <= every:
-                    proc.kill()
-                    proc.wait()
-                    status["rc"] = None
-                    status["error"] = f"timed out after {timeout:.0f} s"
+        try:
+            while True:
+                left = None if timeout is None else timeout - (time.perf_counter() - t0)
+                try:
+                    status["rc"] = proc.wait(timeout=every if left is None else max(0.0, min(every, left)))
                     break
-                if tick is not None:
-                    tick()
+                except subprocess.TimeoutExpired:
+                    if left is not None and left <= every:
+                        status["rc"] = None
+                        status["error"] = f"timed out after {timeout:.0f} s"
+                        break
+                    if tick is not None:
+                        try:
+                            tick()
+                        except Exception as e:  # noqa: BLE001 -- a failed pack must not orphan the job
+                            print(f"[suite] packing {out} while {name} runs failed: {e}", file=sys.stderr)
+        finally:  # whatever happens here, no benchmark is left holding the accelerator for the next
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
     status["seconds"] = round(time.perf_counter() - t0, 1)
     path = os.path.join(out, "raw", f"{name}.json")
     if os.path.exists(path) and os.path.getmtime(path) >= time.time() - status["seconds"] - 1:
@@ -889,10 +912,10 @@ ROWS = {"score": rows_score, "train": rows_train, "train_lora": rows_train, "sim
 
 
 def markdown(bench: dict) -> str:
-    dev = bench["device"]
-    lines = [f"# Benchmark suite ({'quick, tiny presets' if bench['quick'] else 'paper-scale shapes'})", "",
+    dev = bench.get("device", {})  # a folder a call was cut off in before its first save has none
+    lines = [f"# Benchmark suite ({'quick, tiny presets' if bench.get('quick') else 'paper-scale shapes'})", "",
              f"Device: {dev.get('platform')} {dev.get('device_kind')} (x{dev.get('count')}), JAX {dev.get('jax')}; "
-             f"host {bench['host']}; {bench['date']}. Peak used: "
+             f"host {bench.get('host', 'unknown')}; {bench.get('date', 'date unknown')}. Peak used: "
              + (bench["peak"]["name"] if bench.get("peak") else "none (CPU): floors n/a") + ".", "",
              "| path | what | measured | floor | measured/floor | target | peer (same run) | rmjax vs peer |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -929,8 +952,21 @@ def markdown(bench: dict) -> str:
 def pack(folder: str, dest: str) -> None:
     """Write `folder` as a gzipped tarball at `dest` (its top entry the folder's name), atomically."""
     buf = io.BytesIO()
+    top = os.path.basename(os.path.normpath(folder))
     with tarfile.open(fileobj=buf, mode="w:gz") as tar:
-        tar.add(folder, arcname=os.path.basename(os.path.normpath(folder)))
+        for root, dirs, files in os.walk(folder):
+            dirs.sort()
+            here = os.path.normpath(os.path.join(top, os.path.relpath(root, folder)))
+            tar.add(root, arcname=here, recursive=False)
+            for name in sorted(files):
+                # A worker's atomic write (.NAME.*.tmp, then renamed) is left out: it may vanish
+                # between this listing and its reading, as may any file a job replaces.
+                if name.endswith(".tmp"):
+                    continue
+                try:
+                    tar.add(os.path.join(root, name), arcname=os.path.join(here, name))
+                except FileNotFoundError:
+                    continue
     atomic_write_bytes(dest, buf.getvalue())
 
 
@@ -943,7 +979,11 @@ def main(argv=None) -> int:
     p.add_argument("--budget", type=float, default=None,
                    help="seconds for the whole call: each subprocess gets at most what is left, less 15 s to "
                         "write the table and 45 s for each benchmark still to come; one that would get less "
-                        "than 45 s is recorded as skipped")
+                        "than 45 s (the llava-7b score and train_lora jobs: 240 s) is recorded as skipped, "
+                        "with the rest of its path")
+    p.add_argument("--since", type=float, default=None, metavar="UNIX_SECONDS",
+                   help="count --budget from this time rather than from this process's start (device_call.sh "
+                        "passes the call's start, so its installs and this start-up count)")
     p.add_argument("--task", default="put_carrot_on_plate", help="sim scene")
     p.add_argument("--byte-prompt", action="store_true", help="time the byte tokenizer's prompt lengths")
     p.add_argument("--attention", default="einsum", choices=("einsum", "xla", "cudnn"),
@@ -969,6 +1009,7 @@ def main(argv=None) -> int:
                         "(and the --only paths' jobs a cut-off call left only in OUT/raw)")
     p.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    started = time.perf_counter() - (max(0.0, time.time() - args.since) if args.since else 0.0)
     args.out = os.path.abspath(args.out)
     if args.worker:
         return run_worker(args)
@@ -1007,7 +1048,10 @@ def main(argv=None) -> int:
     try:
         device = probe_device()
     except Exception as e:  # noqa: BLE001
-        device = {"platform": "unknown", "device_kind": str(e)[:200]}
+        # Every benchmark would fail the same way, and a table of an unknown device would set the
+        # stored one aside: nothing is run or written.
+        print(f"[suite] the device could not be queried, nothing run: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
     peak = PEAKS[args.peak] if args.peak else device_peak(device)
     sz = sizes(args.quick, args.groups)
     if bench["paths"] and (bench.get("quick", args.quick) != args.quick or bench.get("device", device) != device):
@@ -1021,26 +1065,30 @@ def main(argv=None) -> int:
                  host=f"{platform.machine()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}",
                  date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
 
-    deadline = time.perf_counter() + args.budget if args.budget else None
+    save()  # a call cut off in its first job still leaves a table that --rebuild can fill
+    deadline = started + args.budget if args.budget else None
     tick = (lambda: pack(args.out, args.pack)) if args.pack else None  # while a job runs, only its log grows
     # Under --budget every job still to come keeps RESERVE_S back from the ones before it, so a
     # slow first benchmark cannot leave its peer (or the next path) nothing; a job with less than
-    # that left is skipped rather than started to be killed.
+    # that left (or than its MIN_JOB_S) is skipped rather than started to be killed, and so is the
+    # rest of its path: a peer timed without the rmjax side makes no row.
     plan = {path: jobs(path, args, sz, raw) for path in only}
-    later = sum(map(len, plan.values()))
-    for path in only:
+    for i, path in enumerate(only):
         entry = {"jobs": {}, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
         bench["paths"][path] = entry  # saved after every job: rows come when the path is done
         t0 = time.perf_counter()
         try:
-            for name, cmd in plan[path]:
-                later -= 1
+            for j, (name, cmd) in enumerate(plan[path]):
+                later = len(plan[path]) - j - 1 + sum(len(plan[q]) for q in only[i + 1:])
                 timeout = args.timeout
                 if deadline is not None:
                     left = deadline - time.perf_counter() - 15 - RESERVE_S * later
                     timeout = left if timeout is None else min(timeout, left)
-                    if timeout < RESERVE_S:
-                        entry["jobs"][name] = {"command": " ".join(cmd), "error": "skipped: --budget spent"}
+                    need = RESERVE_S if args.quick else MIN_JOB_S.get(name, RESERVE_S)
+                    if timeout < need or entry["jobs"].get(plan[path][0][0], {}).get("skipped"):
+                        entry["jobs"][name] = {"command": " ".join(cmd), "skipped": True,
+                                               "error": f"skipped: --budget spent ({max(timeout, 0):.0f} s left "
+                                                        f"for it, it needs {need:.0f} s)"}
                         continue
                 entry["jobs"][name] = run_job(name, cmd, args.out, timeout, tick=tick)
                 save()

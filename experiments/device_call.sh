@@ -7,6 +7,7 @@
 #
 #   bash experiments/device_call.sh --out experiments/results/suite_gpu --only train --budget 540
 set -u
+started=$(date +%s)  # --budget counts from here: the installs below are part of the call
 cd "$(dirname "$0")/.." || exit 1
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site1 .whl/*.whl || {
     echo "device_call: installing .whl/ failed (run 'make gpu-wheels' here and carry .whl)" >&2; exit 2; }
@@ -18,4 +19,4 @@ if [ -z "${XLA_PYTHON_CLIENT_MEM_FRACTION:-}" ] && [ -z "${XLA_CLIENT_MEM_FRACTI
     export XLA_CLIENT_MEM_FRACTION=0.95
 fi
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader || true
-exec python3 experiments/bench_suite.py "$@" --pack "${OUT:-/tmp}/suite.tgz"
+exec python3 experiments/bench_suite.py "$@" --since "$started" --pack "${OUT:-/tmp}/suite.tgz"

@@ -325,7 +325,7 @@ def test_suite_budget_keeps_time_for_the_jobs_to_come_and_a_new_machine_keeps_th
     assert limits == {"score_0": 150, "train_0": 70, "train_1": 300 - 180 - 15}
     bench = json.loads((out / "bench.json").read_text())
     assert set(bench["paths"]) == {"score", "train"} and bench["device"]["device_kind"] == "card B"
-    assert bench["paths"]["score"]["jobs"]["score_1"]["error"] == "skipped: --budget spent"
+    assert bench["paths"]["score"]["jobs"]["score_1"]["error"].startswith("skipped: --budget spent (25 s left")
     kept = [p for p in out.iterdir() if p.name.startswith("bench.") and p.name not in ("bench.json", "bench.md")]
     assert len(kept) == 1 and json.loads(kept[0].read_text()) == old
 
@@ -356,3 +356,172 @@ def test_rebuild_takes_in_what_a_cut_off_call_left_only_in_raw(tmp_path, monkeyp
     assert seen["train"]["train"]["result"] == {"rows": ["t"], "partial": True}
     assert "recovered" in seen["train"]["train"]["error"] and "peer_train" not in seen["train"]
     assert seen["score"]["score"]["result"] == {"rows": ["s"]}  # what bench.json had, untouched
+
+
+def test_packing_skips_temporaries_and_files_gone_between_listing_and_reading(tmp_path, monkeypatch):
+    """A worker's atomic write leaves `.NAME.*.tmp` in raw/ for a moment, and a job may replace a
+    file while the suite packs: neither may end the pack (it runs every 30 s beside a job)."""
+    import os
+    import tarfile
+
+    from experiments import bench_suite
+
+    out = tmp_path / "suite_x"
+    (out / "raw").mkdir(parents=True)
+    (out / "raw" / "train.json").write_text("{}")
+    (out / "raw" / ".train.json.abc.tmp").write_text("{")
+    real_walk = os.walk
+
+    def walk(folder):  # lists a file that is renamed away before it is read
+        for root, dirs, files in real_walk(folder):
+            yield root, dirs, files + (["gone.json"] if root.endswith("raw") else [])
+
+    monkeypatch.setattr(bench_suite.os, "walk", walk)
+    dest = str(tmp_path / "suite.tgz")
+    bench_suite.pack(str(out), dest)
+    with tarfile.open(dest) as tar:
+        assert sorted(tar.getnames()) == ["suite_x", "suite_x/raw", "suite_x/raw/train.json"]
+
+
+def test_a_failing_pack_or_an_interrupt_leaves_no_benchmark_running(tmp_path):
+    """run_job's 30 s pack failing is logged and the job goes on; anything that ends run_job itself
+    kills its subprocess first (one left running would hold the GPU's memory against the next)."""
+    import os
+    import sys
+    import time
+
+    from experiments.bench_suite import run_job
+
+    out = tmp_path / "suite"
+    (out / "logs").mkdir(parents=True)
+    (out / "raw").mkdir()
+
+    def failing_pack():
+        raise FileNotFoundError("raw/.x.tmp")
+
+    status = run_job("a", [sys.executable, "-c", "import time; time.sleep(1.0)"], str(out), None,
+                     tick=failing_pack, every=0.2)
+    assert status["rc"] == 0
+    pid_file = tmp_path / "pid"
+
+    def interrupt():
+        raise KeyboardInterrupt
+
+    cmd = [sys.executable, "-c", f"import os, time; open({str(pid_file)!r}, 'w').write(str(os.getpid())); time.sleep(60)"]
+    with pytest.raises(KeyboardInterrupt):
+        run_job("b", cmd, str(out), None, tick=lambda: pid_file.exists() and interrupt(), every=0.2)
+    time.sleep(0.2)
+    with pytest.raises(ProcessLookupError):  # killed and reaped
+        os.kill(int(pid_file.read_text()), 0)
+
+
+def test_a_job_that_cannot_finish_is_skipped_with_its_path_and_the_budget_counts_from_since(tmp_path, monkeypatch):
+    """The first device call, `--only train,score --budget 540` started 30 s before the suite (pip,
+    nvidia-smi): train gets 540 - 30 - 15 - 3 x 45 = 360 s. When train and its peer have spent 380 s,
+    the score job would get 540 - 30 - 380 - 15 - 45 = 70 s, below the 240 s a llava-7b score job needs:
+    it is skipped, and its peer with it (a peer alone makes no row), so the call ends early."""
+    import json
+
+    from experiments import bench_suite
+
+    clock = [100.0]
+    monkeypatch.setattr(bench_suite.time, "perf_counter", lambda: clock[0])
+    monkeypatch.setattr(bench_suite.time, "time", lambda: 1_000_000.0 + clock[0])
+    monkeypatch.setattr(bench_suite, "probe_device", lambda: {"platform": "gpu", "device_kind": "H100"})
+    names = {"train": ["train", "peer_train_1b_r0"], "score": ["score", "peer_forward"]}
+    monkeypatch.setattr(bench_suite, "jobs", lambda path, *a: [(n, ["true"]) for n in names[path]])
+    limits, spend = {}, {"train": 350.0, "peer_train_1b_r0": 30.0}
+
+    def run_job(name, cmd, out, timeout, tick=None):
+        limits[name] = timeout
+        clock[0] += spend[name]
+        return {"rc": 0, "seconds": spend[name]}
+
+    monkeypatch.setattr(bench_suite, "run_job", run_job)
+    for path in names:
+        monkeypatch.setitem(bench_suite.ROWS, path, lambda jobs, peak: [])
+    out = tmp_path / "suite"
+    since = str(1_000_000.0 + clock[0] - 30)
+    assert bench_suite.main(["--out", str(out), "--only", "train,score", "--budget", "540", "--since", since]) == 0
+    assert limits == {"train": 360, "peer_train_1b_r0": 540 - 30 - 350 - 15 - 2 * 45}
+    jobs = json.loads((out / "bench.json").read_text())["paths"]["score"]["jobs"]
+    assert jobs["score"]["skipped"] and "70 s left for it, it needs 240 s" in jobs["score"]["error"]
+    assert jobs["peer_forward"]["skipped"]
+
+
+def test_a_device_that_cannot_be_queried_runs_nothing_and_keeps_the_table(tmp_path, monkeypatch):
+    import json
+
+    from experiments import bench_suite
+
+    def probe():
+        raise RuntimeError("cannot query jax.devices(): CUDA_ERROR_NO_DEVICE")
+
+    monkeypatch.setattr(bench_suite, "probe_device", probe)
+    monkeypatch.setattr(bench_suite, "run_job", lambda *a, **kw: pytest.fail("a job ran"))
+    out = tmp_path / "suite"
+    out.mkdir()
+    old = {"device": {"platform": "gpu", "device_kind": "H100"}, "quick": False, "paths": {"sim": {"rows": [1]}}}
+    (out / "bench.json").write_text(json.dumps(old))
+    assert bench_suite.main(["--out", str(out), "--only", "train"]) == 1
+    assert json.loads((out / "bench.json").read_text()) == old and sorted(p.name for p in out.iterdir()) == \
+        ["bench.json", "logs", "raw"]
+
+
+def test_rebuild_after_a_later_call_keeps_the_path_an_earlier_call_was_cut_off_in(tmp_path, monkeypatch):
+    """Call 1 is cut off in its train job (raw/train.json written, bench.json's train entry without
+    it); call 2 runs --only score. A rebuild then takes train's raw file in by train's own date (not
+    call 2's), and never drops a path bench.json had; a folder with no bench.json at all rebuilds too."""
+    import json
+    import os
+    import time
+
+    from experiments import bench_suite
+
+    fmt = lambda t: time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(t))  # noqa: E731
+    now = time.time()
+    out = tmp_path / "suite"
+    (out / "raw").mkdir(parents=True)
+    bench = {"device": {"platform": "gpu"}, "quick": False, "date": fmt(now), "host": "test",
+             "paths": {"train": {"jobs": {}, "date": fmt(now - 3600)},
+                       "train_lora": {"jobs": {}, "date": fmt(now - 3600)},
+                       "score": {"jobs": {"score": {"rc": 0, "result": {"rows": ["s"]}}}, "date": fmt(now)}}}
+    (out / "bench.json").write_text(json.dumps(bench))
+    (out / "raw" / "train.json").write_text(json.dumps({"rows": ["t"], "partial": True}))
+    os.utime(out / "raw" / "train.json", (now - 1800,) * 2)  # during call 1, before call 2
+    monkeypatch.setattr(bench_suite, "jobs", lambda path, *a: [(path, ["true"])])
+    for path in ("train", "train_lora", "score"):
+        monkeypatch.setitem(bench_suite.ROWS, path, lambda jobs, peak: [])
+    assert bench_suite.main(["--out", str(out), "--rebuild", "--only", "train,train_lora"]) == 0
+    paths = json.loads((out / "bench.json").read_text())["paths"]
+    assert paths["train"]["jobs"]["train"]["result"] == {"rows": ["t"], "partial": True}
+    assert "train_lora" in paths and paths["score"]["jobs"]["score"]["result"] == {"rows": ["s"]}
+    empty = tmp_path / "empty"
+    assert bench_suite.main(["--out", str(empty), "--rebuild", "--only", "train"]) == 0
+
+
+def test_cudnn_is_a_side_figure_after_the_rows_unless_the_rows_use_it(monkeypatch):
+    """On a GPU with the einsum attention, the cuDNN attention-alone try runs after both train rows
+    (a driver crash there must not cost them) and still lands in the grouped row; with
+    `--attention cudnn` it runs first, as the pre-flight of the rows that use it."""
+    import argparse
+
+    from experiments import bench_suite
+
+    order = []
+
+    def time_attention(cfg, calls, impls):
+        order.append(tuple(impls))
+        return {i: {"seconds": 0.0, "calls": {}} for i in impls}
+
+    monkeypatch.setattr(bench_suite, "accelerated", lambda: True)
+    monkeypatch.setattr(bench_train, "time_attention", time_attention)
+    monkeypatch.setattr(bench_suite, "_train_row", lambda cfg, mode, *a, **kw: order.append(mode) or {"step_s": 1.0})
+    sz = bench_suite.sizes(quick=True)
+    for attention, want in (("einsum", [("einsum", "einsum-autodiff"), "grouped", "per-pair", ("einsum", "cudnn")]),
+                            ("cudnn", [("einsum", "einsum-autodiff", "cudnn"), "grouped", "per-pair"])):
+        order.clear()
+        args = argparse.Namespace(worker="train", remat="off", attention=attention, byte_prompt=False,
+                                  no_attribution=True)
+        rows = bench_suite.worker_train(args, sz, lambda res: None)["rows"]
+        assert order == want and "cudnn" in rows[0]["attention_alone"]

@@ -304,8 +304,8 @@ def pack_size(c: int, length: int, t: int, kv: int, heads: int, hd: int, itemsiz
     written and read (4 kv hd itemsize), each of its p L H scores the bias read (itemsize) plus
     4 hd FLOPs.
 
-    At the llava-7b scoring shape (L = 33, T = 636, 32 heads of 128) this picks 16 for 16
-    candidates (111 MB against 393 MB at p = 1) and 16 for 128 (and for 127: the filled-up last
+    At the llava-7b scoring shape (L = 33, T = 643, 32 heads of 128) this picks 16 for 16
+    candidates (112 MB against 397 MB at p = 1) and 16 for 128 (and for 127: the filled-up last
     pack costs what a 128th row would); BENCHMARKS.md has the measured times of every p
     ("Packed shared-block attention")."""
     def cost(p):
@@ -324,7 +324,7 @@ def pack_choices(c: int) -> list[int]:
 def _shared_block(q, k, v, mask, shared, impl: str, pad_to: int):
     """`_shared_packed` at `pack_size` where no gradient is taken, at pack = 1 where one is; every
     pack computes the same function. Scoring (forward only, many candidates over a long prefix:
-    C = 16, L = 33, T = 636 for llava-7b) is bound by copying the prefix C times, which packing
+    C = 16, L = 33, T = 643 for llava-7b) is bound by copying the prefix C times, which packing
     removes; in training the larger bias would be differentiated too (cuDNN's backward writes its
     gradient), so training keeps pack = 1, its forward and backward unchanged by this dispatch."""
     g, c, length, kv, r, hd = q.shape
