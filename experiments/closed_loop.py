@@ -23,7 +23,7 @@ from flax import nnx
 from experiments.provenance import provenance, provenance_markdown
 from rmjax import actions
 from rmjax.errors import ConfigError
-from rmjax.fileio import atomic_write_figure, atomic_write_json, atomic_write_text
+from rmjax.fileio import atomic_write_figure, atomic_write_json, atomic_write_text, require_results_folder
 from rmjax.instructions import encode_instructions
 
 SELECTORS = ("greedy", "sample", "robomonkey", "sample-verify", "majority", "random", "sim-oracle")
@@ -234,6 +234,7 @@ def start(policy_run: str, verifier_run: str | None, out: str, cfg) -> tuple:
     """
     from rmjax.policy_io import load_policy
 
+    require_results_folder(out, "--out", dataclasses.asdict(cfg))
     policy = load_policy(policy_run)
     if verifier_run:
         check_verifier_fits(verifier_run, policy)

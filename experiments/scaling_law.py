@@ -28,7 +28,7 @@ from experiments.provenance import provenance, provenance_markdown
 from rmjax import actions
 from rmjax.actions import ActionStats
 from rmjax.errors import ConfigError
-from rmjax.fileio import atomic_write_figure, atomic_write_json, atomic_write_text
+from rmjax.fileio import atomic_write_figure, atomic_write_json, atomic_write_text, require_results_folder
 from rmjax.instructions import DEFAULT_MAX_LEN, encode_instructions
 from rmjax.samplers import GaussianSampler, Sampler
 
@@ -266,6 +266,7 @@ def main_sweep(cfg: SweepConfig, out: str, make_sampler, image_size_of, progress
     from data_pipeline.rlds import ReaderConfig, episode_tuples, iter_episodes
     from data_pipeline.stats import load_or_compute_stats
 
+    require_results_folder(out, "--out", dataclasses.asdict(cfg))
     os.makedirs(out, exist_ok=True)
     reader = ReaderConfig(data_dir=cfg.data_dir, split=cfg.split, seed=cfg.seed, process_index=0, process_count=1)
     stats = load_or_compute_stats(dataclasses.replace(reader, split=cfg.stats_split), out)

@@ -39,7 +39,7 @@ from experiments.verifier_metrics import bootstrap_mean, pairwise_report, select
 from rmjax import actions
 from rmjax.actions import ActionStats
 from rmjax.errors import ConfigError, DataError
-from rmjax.fileio import atomic_write_figure, atomic_write_json, atomic_write_text
+from rmjax.fileio import atomic_write_figure, atomic_write_json, atomic_write_text, require_results_folder
 from rmjax.instructions import encode_instructions
 from rmjax.losses import preference_scores
 
@@ -356,6 +356,7 @@ def run_report(cfg: ReportConfig, out: str, progress: bool = True, command: list
     """Load everything (failing on bad input before any long work), evaluate, write the outputs."""
     from rmjax.policy_io import load_policy
 
+    require_results_folder(out, "--out", dataclasses.asdict(cfg))
     splits = {"in_distribution": cfg.prefs}
     if cfg.prefs_ood:
         splits["out_of_distribution"] = cfg.prefs_ood

@@ -55,8 +55,8 @@ def item_metadata_tree(item_folder: str):
     (`DIR/<step>/<item>`). Read from the folder, as a fresh process's manager knows no handler for
     it yet; orbax then warns that the step's own metadata file is not in the item folder, which is
     where it never is."""
-    with orbax_warnings_off():
-        metadata = ocp.StandardCheckpointer().metadata(item_folder).item_metadata
+    with orbax_warnings_off():  # a relative path gives None, not an error: it read as "nothing to check"
+        metadata = ocp.StandardCheckpointer().metadata(os.path.abspath(item_folder)).item_metadata
     return metadata.tree if hasattr(metadata, "tree") else metadata
 
 

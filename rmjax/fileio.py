@@ -29,6 +29,24 @@ def require_folder(path: str, flag: str) -> None:
         raise ConfigError(f"{flag} {path!r}: {above!r} is not writable by this user")
 
 
+def require_results_folder(path: str, flag: str, keys) -> None:
+    """`require_folder`, and refuse a folder holding another command's outputs, whose config.json a
+    report would replace: a training run (checkpoints/) or a config.json with keys that are not among
+    `keys` (this command's config fields; an older version's file may lack some). A rerun of the same
+    command replaces its own results, which are remade from their inputs."""
+    require_folder(path, flag)
+    if os.path.isdir(os.path.join(path, "checkpoints")):
+        raise ConfigError(f"{flag} {path!r} holds a training run (it has checkpoints/), whose config.json this "
+                          f"command would replace: use a new {flag}")
+    config = os.path.join(path, "config.json")
+    if os.path.exists(config):
+        recorded = read_json(config, f"delete it or use a new {flag}")
+        foreign = sorted(set(recorded) - set(keys)) if isinstance(recorded, dict) else ["(not a JSON object)"]
+        if foreign or not recorded:
+            raise ConfigError(f"{flag} {path!r} holds another command's output: {config} is not this command's "
+                              f"config (it has {', '.join(foreign[:4]) or 'no keys'}): use a new {flag}")
+
+
 def atomic_write_bytes(path: str, data: bytes) -> None:
     """Write `data` to `path` through a temporary file in the same folder and an atomic rename."""
     folder = os.path.dirname(os.path.abspath(path))

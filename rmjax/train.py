@@ -560,6 +560,8 @@ def check_checkpoint_fits(run_dir: str, model: dict, what: str, hint: str = "") 
             except ConfigError as e:
                 raise ConfigError(f"{e}{hint}") from None
             return
+    raise ConfigError(f"{what}: no checkpoint under {os.path.join(run_dir, 'checkpoints')} (steps {steps}) has "
+                      f"readable metadata; they are damaged or not orbax checkpoints of a verifier")
 
 
 def read_run_config(run_dir: str, needs=("model",)) -> dict:

@@ -390,3 +390,54 @@ def test_bad_input_is_exit_2_naming_what(fixture_dirs, case, message, capsys):
     line = [x for x in err.splitlines() if x.startswith("rmjax: error:")]
     assert line and message in line[-1], err
     assert not os.path.exists(os.path.join(out, "report.json"))
+
+
+def test_init_from_a_relative_path_is_checked_like_an_absolute_one(fixture_dirs, capsys, monkeypatch):
+    """orbax reads no metadata from a relative path: `verifier train --init RUN` then skipped the
+    shape check, wrote the new run and failed at the restore with no parameter named."""
+    d = fixture_dirs
+    resized = _resized_verifier(d)
+    monkeypatch.chdir(os.path.dirname(resized))
+    new = str(d["root"] / "from_relative")
+    assert cli.main(["verifier", "train", "--init", os.path.basename(resized), "--prefs", d["prefs"], "--run", new,
+                     "--no-progress", "--set", "steps=1"]) == 2
+    assert "embed_tokens" in capsys.readouterr().err and not os.path.exists(new)
+
+
+def test_an_out_folder_holding_another_commands_output_is_refused(fixture_dirs, capsys, tmp_path):
+    """`--out` onto a run or another command's folder would have replaced its config.json (a policy
+    or verifier run could then not resume): refused, the folder untouched. A rerun into its own
+    report folder replaces the report."""
+    from experiments.closed_loop import EvalConfig, start
+    from rmjax.errors import ConfigError
+
+    d = fixture_dirs
+    runs = {}
+    for name in ("policy", "verifier", "prefs"):
+        runs[name] = str(tmp_path / name)
+        shutil.copytree(d[name], runs[name])
+    listing = lambda: {n: sorted(os.listdir(r)) for n, r in runs.items()}  # noqa: E731
+    configs = lambda: {n: open(os.path.join(runs[n], "config.json")).read() for n in ("verifier", "prefs")}  # noqa: E731
+    before = listing(), configs()
+
+    def report(out, bootstrap="10"):
+        return cli.main(["report", "verifier", "--prefs", d["heldout"], "--verifier", d["verifier"], "--policy",
+                         d["policy"], "--max-k", "2", "--max-groups", "4", "--bootstrap", bootstrap, "--no-progress",
+                         "--out", out])
+
+    for name, run in runs.items():
+        assert report(run) == 2
+        want = "another command's output" if name == "prefs" else "holds a training run"
+        assert want in capsys.readouterr().err
+    assert cli.main(["sweep", "scaling", "--data-dir", d["prefs"], "--samplers", "random", "--out", runs["prefs"]]) == 2
+    assert "another command's output" in capsys.readouterr().err
+    cfg = EvalConfig(tasks=("put_carrot_on_plate",), policy=d["policy"], selectors=("greedy",))
+    with pytest.raises(ConfigError, match="holds a training run"):
+        start(d["policy"], None, runs["policy"], cfg)
+    assert before == (listing(), configs())
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    assert report(str(afile)) == 2 and "is a file, not a folder" in capsys.readouterr().err
+    out = str(tmp_path / "report")
+    assert report(out) == 0 and report(out, bootstrap="20") == 0  # a rerun with other flags replaces it
+    assert json.load(open(os.path.join(out, "config.json")))["bootstrap"] == 20
