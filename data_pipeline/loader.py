@@ -26,7 +26,7 @@ import numpy as np
 
 from rmjax import actions
 from rmjax.actions import ActionStats
-from rmjax.errors import ConfigError
+from rmjax.errors import ConfigError, DataError
 from rmjax.fileio import read_json
 from data_pipeline import shards
 from data_pipeline.images import decode_image
@@ -122,7 +122,7 @@ def make_loader(cfg: LoaderConfig) -> grain.DataLoader | Iterator[dict]:
                                           num_epochs=cfg.num_epochs, seed=cfg.seed)
     ops = [ParseGroup(cfg.image_size, load_stats(cfg.stats_dir or cfg.prefs_dir), cfg.vocab_size),
            grain.transforms.Batch(cfg.groups_per_batch, drop_remainder=cfg.drop_remainder)]
-    loader = grain.DataLoader(data_source=_Slice(source, lo, hi), sampler=sampler, operations=ops,
+    loader = grain.DataLoader(data_source=_Slice(source, lo, hi, cfg.prefs_dir), sampler=sampler, operations=ops,
                               worker_count=cfg.worker_count)
     if not cfg.pad_last:
         return loader
@@ -131,16 +131,23 @@ def make_loader(cfg: LoaderConfig) -> grain.DataLoader | Iterator[dict]:
 
 
 class _Slice:
-    """Records [lo, hi) of a random-access source, indexed from 0."""
+    """Records [lo, hi) of a random-access source, indexed from 0; a record that cannot be read is a
+    DataError naming its shard (`prefs_dir`'s), not the ArrayRecord reader's bare RuntimeError."""
 
-    def __init__(self, source, lo: int, hi: int):
-        self.source, self.lo, self.hi = source, lo, hi
+    def __init__(self, source, lo: int, hi: int, prefs_dir: str):
+        self.source, self.lo, self.hi, self.prefs_dir = source, lo, hi, prefs_dir
 
     def __len__(self):
         return self.hi - self.lo
 
     def __getitem__(self, i):
-        return self.source[self.lo + i]
+        try:
+            return self.source[self.lo + i]
+        except (RuntimeError, OSError) as e:  # a damaged chunk: the size check cannot see an edit in place
+            raise DataError(f"preference shard {shards.locate_record(self.prefs_dir, self.lo + i)} cannot be read "
+                            f"({e}); rerun 'rmjax prefs generate' with the flags in its config.json (it checks "
+                            f"every shard's checksum and regenerates from the damaged one on) or copy the folder "
+                            f"again") from None
 
     def __repr__(self):  # grain checks a restored iterator's source by its repr
         return f"_Slice({self.source!r}, lo={self.lo}, hi={self.hi})"

@@ -172,6 +172,20 @@ def loadable_shard_paths(out: str) -> list[str]:
     return paths
 
 
+def locate_record(out: str, index: int) -> str:
+    """Which shard of `out` holds record `index` of `loadable_shard_paths(out)` in order, and where:
+    "FILE, record J" (the folder alone where a manifest does not count its groups)."""
+    start = 0
+    for m in all_manifests(out):
+        for entry in m["shards"]:
+            if "groups" not in entry:
+                return out
+            if index < start + entry["groups"]:
+                return f"{os.path.join(out, entry['file'])}, record {index - start}"
+            start += entry["groups"]
+    return out
+
+
 def unfinished_processes(manifests: list[dict], count: int) -> list[int]:
     """The processes of a `count`-process generation without a complete manifest among `manifests`."""
     done = {m["process_index"] for m in manifests if m["complete"] and m["num_processes"] == count}

@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 from rmjax import config as config_lib
 from rmjax.checkpoint import check_shapes, checkpoint_manager, item_metadata_tree, tree_shapes
-from rmjax.errors import ConfigError, NonFiniteLoss, UserError, brief
+from rmjax.errors import ConfigError, DataError, NonFiniteLoss, UserError, brief
 from rmjax.fileio import (append_json_line, atomic_write_bytes, atomic_write_text, read_json, read_json_lines,
                           require_folder, truncate_json_lines)
 from rmjax.losses import grouped_margin_bradley_terry, rmse_regression
@@ -468,8 +468,8 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
             if done < cfg.steps:
                 try:
                     batch = task.prepare(_next_batch(batches, done, cfg.steps, run))
-                except BatchesRanOut as e:  # step `done` is still checked, logged and (below) saved
-                    ran_out = e
+                except (BatchesRanOut, DataError) as e:  # step `done` is still checked, logged and (below)
+                    ran_out = e  # saved: after a damaged record is repaired, the run resumes at its batch
             metrics = jax.device_get(metrics)
             # The gradient too: a finite loss (of the parameters before the update) with an inf
             # gradient has already written NaN into the parameters, which must not be saved.
@@ -504,6 +504,9 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
             ran_out_save = ran_out is not None and jax.process_count() == 1
             if done % cfg.checkpoint_every == 0 or done == cfg.steps or stopping or ran_out_save:
                 run.save(done, state, loader_state, {"step": done})
+            if isinstance(ran_out, DataError):
+                saved = f"; step {done} is saved: rerun the same command to resume" if ran_out_save else ""
+                raise DataError(f"{ran_out}{saved}") from None
             if ran_out is not None:
                 raise ran_out
             if stopping:

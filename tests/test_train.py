@@ -169,6 +169,34 @@ def test_batches_running_out_before_the_last_step_is_a_clear_error_that_keeps_wh
         assert [json.loads(line)["step"] for line in open(os.path.join(out, "metrics.jsonl"))] == [count]
 
 
+def test_a_damaged_record_stops_with_its_shard_named_and_the_steps_before_it_saved(prefs, tmp_path):
+    """A shard edited in place (its size unchanged, so the loader's up-front check passes) fails at
+    its damaged record: a DataError naming the shard, the steps trained before it saved, and once the
+    shard is repaired the same run resumes there and finishes."""
+    from damage import flip_middle_bytes
+    from data_pipeline import shards
+    from rmjax.errors import DataError
+
+    damaged = str(tmp_path / "prefs")
+    shutil.copytree(prefs, damaged)
+    last = shards.loadable_shard_paths(damaged)[-1]
+    flip_middle_bytes(last)
+    loader = LoaderConfig(damaged, groups_per_batch=8, image_size=(8, 8), vocab_size=toy_reward.V, seed=1,
+                          num_epochs=None, shuffle=False, process_index=0, process_count=1)
+    steps = sum(1 for _ in make_loader(dataclasses.replace(LoaderConfig(prefs, groups_per_batch=8, image_size=(8, 8),
+                                                                       vocab_size=toy_reward.V), num_epochs=1)))
+    cfg = TrainConfig(steps=steps, groups_per_batch=8, checkpoint_every=100, log_every=100, async_checkpoints=False)
+    out = str(tmp_path / "run")
+    with pytest.raises(DataError, match=f"{os.path.basename(last)}, record .* cannot be read .* step .* is saved"):
+        fit(toy_reward.task(), cfg, out, resolved(cfg, loader=loader), lambda: iter(make_loader(loader)),
+            progress=False)
+    saved = steps_saved(out)
+    assert len(saved) == 1 and 0 < saved[0] < steps
+    shutil.copy(os.path.join(prefs, os.path.basename(last)), last)  # repaired
+    assert fit(toy_reward.task(), cfg, out, resolved(cfg, loader=loader), lambda: iter(make_loader(loader)),
+               progress=False)["step"] == steps
+
+
 def test_corrupt_run_config_is_exit_2(prefs, tmp_path):
     out = tmp_path / "run"
     out.mkdir()
