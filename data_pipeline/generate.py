@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from rmjax.actions import ActionStats
 from rmjax.errors import ConfigError, DataError
-from rmjax.fileio import atomic_write_json, read_json, require_folder
+from rmjax.fileio import atomic_write_json, read_config, read_json, require_folder
 from rmjax.instructions import DEFAULT_MAX_LEN, encode_instructions
 from rmjax.samplers import Sampler
 from data_pipeline import shards
@@ -100,6 +100,7 @@ class PrefsConfig:
                             seed=self.seed, process_index=process_index, process_count=self.num_processes)
 
 
+PREFS_KEYS = frozenset(f.name for f in dataclasses.fields(PrefsConfig))  # what OUT/config.json may hold
 POLICY_PIN_FILE = "policy_pin.json"  # the policy step the first process to start claimed (pin_policy_step)
 DATASET_FILE = "dataset.json"  # the input's identity (data_pipeline.stats.dataset_identity), checked on resume
 
@@ -111,7 +112,7 @@ def pin_policy_step(cfg: PrefsConfig, out: str) -> PrefsConfig:
         return cfg
     path = os.path.join(out, "config.json")
     if os.path.exists(path):
-        recorded = read_json(path, "use a new --out")
+        recorded = read_config(path, PREFS_KEYS, "use a new --out")
         if "policy_step" not in recorded:  # started before steps were pinned: resumes on the latest
             return cfg
         if recorded["policy_step"] is not None:
@@ -150,7 +151,7 @@ def check_config(cfg: PrefsConfig, out: str) -> bool:
     path = os.path.join(out, "config.json")
     if not os.path.exists(path):
         return False
-    existing = read_json(path, "use a new --out")
+    existing = read_config(path, PREFS_KEYS, "use a new --out")
     wanted = cfg.to_dict()
     # A key absent there reads as None: folders from before a field existed resume at its default.
     diff = sorted(k for k in set(existing) | set(wanted) if existing.get(k) != wanted.get(k))
@@ -349,7 +350,7 @@ def summarize_prefs(out: str) -> dict:
     path = os.path.join(out, "config.json")
     if not os.path.exists(path):
         raise ConfigError(f"{out!r} is not a preference folder (no config.json)")
-    cfg = read_json(path, "not written by 'rmjax prefs generate' as it stands")
+    cfg = read_config(path, PREFS_KEYS, f"{out!r} is not a preference folder written by 'rmjax prefs generate'")
     manifests = shards.all_manifests(out)
     entries = [s for m in manifests for s in m["shards"]]
     valid = sum(s["valid_actions"] for s in entries)

@@ -40,11 +40,22 @@ def require_results_folder(path: str, flag: str, keys) -> None:
                           f"command would replace: use a new {flag}")
     config = os.path.join(path, "config.json")
     if os.path.exists(config):
-        recorded = read_json(config, f"delete it or use a new {flag}")
-        foreign = sorted(set(recorded) - set(keys)) if isinstance(recorded, dict) else ["(not a JSON object)"]
-        if foreign or not recorded:
-            raise ConfigError(f"{flag} {path!r} holds another command's output: {config} is not this command's "
-                              f"config (it has {', '.join(foreign[:4]) or 'no keys'}): use a new {flag}")
+        read_config(config, keys, f"{flag} {path!r} holds another command's output: use a new {flag}")
+
+
+def read_config(path: str, keys, what: str) -> dict:
+    """The config.json at `path`, which must be a JSON object of this command's config `keys` (an
+    older version's may lack some). One that is not an object, or has keys of another command's
+    config (a policy run's given for a verifier run's, a report's for a run's), is a ConfigError
+    naming them, rather than a traceback or a page-long diff later; `what` says what to do."""
+    recorded = read_json(path, what)
+    if not isinstance(recorded, dict):
+        raise ConfigError(f"{path} is not a JSON object but a {type(recorded).__name__}; {what}")
+    foreign = sorted(set(recorded) - set(keys))
+    if foreign or not recorded:
+        listed = ", ".join(foreign[:4]) + (", ..." if len(foreign) > 4 else "")
+        raise ConfigError(f"{path} is another command's config, not this one's (it has {listed or 'no keys'}); {what}")
+    return recorded
 
 
 def atomic_write_bytes(path: str, data: bytes) -> None:

@@ -39,7 +39,7 @@ from rmjax.actions import ActionStats
 from rmjax.checkpoint import Checkpointer
 from rmjax.config import check_seed
 from rmjax.errors import ConfigError, NonFiniteLoss
-from rmjax.fileio import (append_json_line, atomic_write_figure, atomic_write_json, read_json, read_json_lines,
+from rmjax.fileio import (append_json_line, atomic_write_figure, atomic_write_json, read_config, read_json_lines,
                           require_folder, truncate_json_lines)
 from rmjax.models.policy import Policy, PolicyConfig, count_params
 
@@ -158,7 +158,7 @@ def check_run_dir(run_dir: str, resolved: Mapping[str, Any]) -> bool:
     require_folder(run_dir, "--out")
     path = os.path.join(run_dir, CONFIG_FILE)
     if os.path.exists(path):
-        old = read_json(path, "use a new --out")
+        old = read_config(path, resolved, "use a new --out")
         diffs = _differences(old, dict(resolved))
         if diffs:
             raise ConfigError(f"{run_dir} holds a run with another configuration ({'; '.join(diffs[:5])}"

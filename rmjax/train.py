@@ -39,8 +39,8 @@ from tqdm import tqdm
 from rmjax import config as config_lib
 from rmjax.checkpoint import check_shapes, checkpoint_manager, item_metadata_tree, tree_shapes
 from rmjax.errors import ConfigError, DataError, NonFiniteLoss, UserError, brief
-from rmjax.fileio import (append_json_line, atomic_write_bytes, atomic_write_text, read_json, read_json_lines,
-                          require_folder, truncate_json_lines)
+from rmjax.fileio import (append_json_line, atomic_write_bytes, atomic_write_text, read_config, read_json,
+                          read_json_lines, require_folder, truncate_json_lines)
 from rmjax.losses import grouped_margin_bradley_terry, rmse_regression
 from rmjax.sharding import batch_sharding, make_mesh, state_shardings
 
@@ -180,7 +180,7 @@ class Run:
         require_folder(self.dir, "--run")
         path = os.path.join(self.dir, "config.json")
         if os.path.exists(path):
-            existing = read_json(path, "restore it or use a new --run")
+            existing = read_config(path, resolved, "restore it or use a new --run")
             # A key absent there reads as None: a run from before a field existed (with a None
             # default) resumes; the file is rewritten with the field below.
             diff = _diff(existing, resolved)
@@ -575,7 +575,7 @@ def read_run_config(run_dir: str, needs=("model",)) -> dict:
         raise ConfigError(f"run {run_dir!r} has no config.json; is it a folder written by 'rmjax verifier train' "
                           f"or 'rmjax convert llava'?")
     resolved = read_json(path, "restore it or make the run again")
-    missing = [k for k in needs if k not in resolved]
+    missing = [k for k in needs if k not in resolved] if isinstance(resolved, dict) else list(needs)
     if missing:
         raise ConfigError(f"{path} lacks {missing}; is {run_dir!r} a verifier run (from 'rmjax verifier train' or "
                           f"'rmjax convert llava'), not a base policy or another folder?")

@@ -209,6 +209,36 @@ def test_corrupt_run_config_is_exit_2(prefs, tmp_path):
     assert proc.returncode == 2 and "is a file, not a folder" in proc.stderr and (tmp_path / "f").read_text() == "x"
 
 
+def test_a_config_json_of_another_kind_is_refused_naming_it(tmp_path):
+    """A --run, --out or preference folder whose config.json is another command's (a policy run's
+    given as a verifier run, a verifier run's as a policy run's or a preference folder) or not an
+    object at all: a ConfigError naming the file and its foreign keys, the file left as it was (it
+    was a TypeError, an AttributeError, a KeyError or a page-long diff of two configs)."""
+    from data_pipeline.generate import PrefsConfig, check_config, summarize_prefs
+    from rmjax.policy_train import check_run_dir
+
+    cfg = TrainConfig(steps=1)
+    verifier_run = resolved(cfg, model={}, loader={})
+    policy_run = {"data": {}, "policy": {}, "train": {}}
+    cases = [("[1, 2]", "not a JSON object but a list"),
+             (json.dumps(policy_run), r"another command's config, not this one's \(it has data"),
+             (json.dumps(verifier_run), r"another command's config, not this one's \(it has loader, model")]
+    for i, (text, message) in enumerate(cases):
+        out = tmp_path / str(i)
+        out.mkdir()
+        (out / "config.json").write_text(text)
+        if i != 1:
+            with pytest.raises(ConfigError, match=message):
+                Run(str(out), verifier_run if i == 0 else resolved(cfg, other={}), cfg)
+        if i != 2:
+            with pytest.raises(ConfigError, match=message):
+                check_run_dir(str(out), policy_run if i == 0 else verifier_run)
+        for call in (lambda: check_config(PrefsConfig(data_dir="D", policy="random"), str(out)), lambda: summarize_prefs(str(out))):
+            with pytest.raises(ConfigError, match=message):
+                call()
+        assert (out / "config.json").read_text() == text
+
+
 def test_corrupt_checkpoint_is_reported_and_the_previous_used(prefs, reference, tmp_path):
     out = str(tmp_path / "run")
     shutil.copytree(reference, out)
