@@ -26,14 +26,15 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm import tqdm
 
 from rmjax.actions import ActionStats
-from rmjax.errors import ConfigError, DataError
-from rmjax.fileio import atomic_write_json, read_config, read_json, require_folder
+from rmjax.errors import ConfigError, DataError, UserError
+from rmjax.fileio import FILE_MODE, atomic_write_json, read_config, read_json, require_folder
 from rmjax.instructions import DEFAULT_MAX_LEN, encode_instructions
 from rmjax.samplers import Sampler
 from data_pipeline import shards
 from data_pipeline.images import decode_images
 from data_pipeline.preferences import comparison_counts, make_clusterer
-from data_pipeline.rlds import ReaderConfig, SkipCounter, StepTuple, iter_tuples, open_builder, require_split
+from data_pipeline.rlds import (ReaderConfig, SkipCounter, StepTuple, iter_tuples, open_builder, require_split,
+                                 validate_schema)
 from data_pipeline.stats import dataset_identity, load_or_compute_stats
 
 SAMPLER_CHOICES = ("policy", "gaussian", "random")
@@ -127,6 +128,7 @@ def pin_policy_step(cfg: PrefsConfig, out: str) -> PrefsConfig:
     pin = os.path.join(out, POLICY_PIN_FILE)
     claim = {"policy": cfg.policy, "policy_step": latest_policy_step(cfg.policy)}
     fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{POLICY_PIN_FILE}.")
+    os.fchmod(fd, FILE_MODE)
     with os.fdopen(fd, "w") as f:
         json.dump(claim, f)
     try:
@@ -279,27 +281,40 @@ def generate(cfg: PrefsConfig, out: str, process_index: int, make_sampler: Calla
     `make_sampler` must sample the policy checkpoint `pin_policy_step(cfg, out).policy_step`: generate
     has pinned it before it calls `make_sampler`, so asking there gives the same step."""
     if not 0 <= process_index < cfg.num_processes:
-        raise ConfigError(f"process index {process_index} is outside 0..{cfg.num_processes - 1}")
+        raise ConfigError(f"process index {process_index} (--process-id) is outside 0..{cfg.num_processes - 1} "
+                          f"(--num-processes {cfg.num_processes})")
     require_folder(out, "--out")
     builder = open_builder(cfg.data_dir)  # fail on a bad path before writing anything
     require_split(builder, cfg.split, cfg.data_dir)
+    require_split(builder, cfg.stats_split, cfg.data_dir)
+    validate_schema(builder, cfg.image_key)
     if builder.info.splits[cfg.split].num_examples == 0:
         raise DataError("the split has no episodes to generate preferences from", source=cfg.data_dir,
                         split=cfg.split)
     if cfg.policy != "random" and not os.path.isdir(cfg.policy):
         raise ConfigError(f"policy run {cfg.policy!r} does not exist (train one with 'rmjax policy train')")
+    pin = os.path.join(out, POLICY_PIN_FILE)
+    pinned_here = not os.path.exists(pin)
     cfg = pin_policy_step(cfg, out)
-    resuming = check_config(cfg, out)
-    reader = cfg.reader(process_index)
-    stats_reader = dataclasses.replace(reader, split=cfg.stats_split)
-    identity = {"split": dataset_identity(reader), "stats_split": dataset_identity(stats_reader)}
-    identity_path = os.path.join(out, DATASET_FILE)
-    if resuming and os.path.exists(identity_path) and read_json(identity_path, "use a new --out") != identity:
-        raise ConfigError(f"the dataset at {cfg.data_dir} changed since {out} was started (files, sizes or "
-                          f"contents differ from {identity_path}); its shards would mix two datasets: "
-                          f"use a new --out")
-    stats = load_or_compute_stats(stats_reader, out, identity["stats_split"])
-    sampler = make_sampler(stats)  # a bad checkpoint fails here, before config or shards are written
+    try:
+        resuming = check_config(cfg, out)
+        reader = cfg.reader(process_index)
+        stats_reader = dataclasses.replace(reader, split=cfg.stats_split)
+        identity = {"split": dataset_identity(reader), "stats_split": dataset_identity(stats_reader)}
+        identity_path = os.path.join(out, DATASET_FILE)
+        if resuming and os.path.exists(identity_path) and read_json(identity_path, "use a new --out") != identity:
+            raise ConfigError(f"the dataset at {cfg.data_dir} changed since {out} was started (files, sizes or "
+                              f"contents differ from {identity_path}); its shards would mix two datasets: "
+                              f"use a new --out")
+        # (A failure past here leaves the statistics' cache, named by the split's contents: reused.)
+        stats = load_or_compute_stats(stats_reader, out, identity["stats_split"])
+        sampler = make_sampler(stats)  # a bad checkpoint fails here, before config or shards are written
+    except UserError:
+        # Bad input in a new folder: the pin this call made goes too, so a corrected rerun (say,
+        # another --policy-step) is not held to it. Once config.json exists the config pins the step.
+        if pinned_here and not os.path.exists(os.path.join(out, "config.json")) and os.path.exists(pin):
+            os.unlink(pin)
+        raise
     if not resuming:
         atomic_write_json(os.path.join(out, "config.json"), cfg.to_dict())
     if not os.path.exists(identity_path):

@@ -118,12 +118,6 @@ def make_loader(cfg: LoaderConfig) -> grain.DataLoader | Iterator[dict]:
     if hi == lo:
         raise ConfigError(f"{cfg.prefs_dir!r} has {len(source)} groups, fewer than the {count} processes: "
                           f"process {index} would read none")
-    if cfg.groups_per_batch > hi - lo and not cfg.pad_last:
-        # One pass would make no batch; repeated passes would fill each batch with copies of the
-        # same groups (and a huge batch runs the host out of memory before the first step).
-        raise ConfigError(f"groups_per_batch {cfg.groups_per_batch} is more than the {hi - lo} groups "
-                          f"{'this process reads' if count > 1 else 'there are'} in {cfg.prefs_dir!r}; lower it "
-                          f"(verifier train: --set groups_per_batch=N) or generate more preferences")
     sampler = grain.samplers.IndexSampler(hi - lo, shard_options=grain.sharding.NoSharding(), shuffle=cfg.shuffle,
                                           num_epochs=cfg.num_epochs, seed=cfg.seed)
     ops = [ParseGroup(cfg.image_size, load_stats(cfg.stats_dir or cfg.prefs_dir), cfg.vocab_size),

@@ -80,6 +80,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rmjax: error: {e.strerror or e}{': ' + where if where else ''} (check the paths given and their "
               f"permissions)", file=sys.stderr)
         return EXIT_USER_ERROR
+    except Exception as e:  # noqa: BLE001 -- (last) out of memory: the settings do not fit this machine
+        if not (isinstance(e, MemoryError) or "RESOURCE_EXHAUSTED" in str(e)):
+            raise
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:300]
+        print(f"rmjax: error: out of memory ({first}); lower the batch (verifier train: --set groups_per_batch=N, "
+              f"prefs generate: --batch-size) or the model size, or turn on remat (--set model.remat=true)",
+              file=sys.stderr)
+        return EXIT_USER_ERROR
 
 
 if __name__ == "__main__":

@@ -31,8 +31,10 @@ def add_closed_loop_args(parser: argparse.ArgumentParser) -> None:
     from experiments.closed_loop import ORACLE_GRIPPERS
 
     parser.add_argument("--policy", required=True, help="base policy run directory")
-    parser.add_argument("--verifier", help="verifier run directory (needed by robomonkey and sample-verify)")
-    parser.add_argument("--envs", type=int, default=64, help="envs (episodes) per task and selector or K̂")
+    parser.add_argument("--verifier", help="verifier run directory (needed by the selectors that score: "
+                                           "robomonkey, and sample-verify in eval sim)")
+    parser.add_argument("--envs", type=int, default=64,
+                        help="envs run at once: episodes per task and selector (eval sim) or per K̂ (sweep sim)")
     parser.add_argument("--seed", type=seed, default=0, help="seed of the initial states and sampling")
     parser.add_argument("--n-samples", type=int, default=5,
                         help="N̂: policy samples per step (RoboMonkey's Gaussian fit)")
@@ -46,6 +48,7 @@ def add_closed_loop_args(parser: argparse.ArgumentParser) -> None:
 
 def register(groups) -> None:
     from experiments.closed_loop import SELECTORS
+    from sim_mjx.tasks import TASKS
 
     ev = groups.add_parser("eval", help="closed-loop evaluation", description="Closed-loop evaluation in sim_mjx.")
     cmds = ev.add_subparsers(dest="cmd", metavar="SUBCOMMAND", required=True)
@@ -56,7 +59,7 @@ def register(groups) -> None:
                      "candidates in a copy of the env for --lookahead steps and acts on the one that got furthest "
                      "(gripper-to-object plus object-to-goal distance, success bonus). Writes OUT/metrics.json (95% Wilson "
                      "intervals), OUT/report.md, OUT/success.png and OUT/config.json."))
-    sim.add_argument("--task", required=True, help="task name, comma-separated task names, or all")
+    sim.add_argument("--task", required=True, help=f"task name, comma-separated task names, or all ({', '.join(sorted(TASKS))})")
     add_closed_loop_args(sim)
     sim.add_argument("--selectors", default="greedy,robomonkey", help=f"comma-separated, from {', '.join(SELECTORS)}")
     sim.add_argument("--k-candidates", type=int, default=16,

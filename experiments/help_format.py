@@ -15,7 +15,8 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
-        if action.default is None or "default" in text:
+        # A switch's default (False) and an empty list say nothing a reader needs.
+        if action.default is None or action.nargs == 0 or action.default == [] or "default" in text:
             return text
         return super()._get_help_string(action)
 
@@ -26,6 +27,17 @@ def seed(text: str) -> int:
         return check_seed(int(text))
     except (ValueError, ConfigError) as e:
         raise argparse.ArgumentTypeError(str(e) if isinstance(e, ConfigError) else f"not an integer: {text!r}")
+
+
+def positive_int(text: str) -> int:
+    """argparse type of a count that must be at least 1 (argparse then exits 2 naming the flag)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
 
 
 def int_list(text: str) -> list[int]:

@@ -7,7 +7,7 @@ import json
 import os
 import sys
 
-from experiments.help_format import HelpFormatter, seed
+from experiments.help_format import HelpFormatter, positive_int, seed
 from rmjax.models.policy import PRESETS
 
 _HELP = HelpFormatter
@@ -75,7 +75,7 @@ def register(groups) -> None:
     tr.add_argument("--checkpoint-every", type=int, default=500, help="save a checkpoint every this many steps "
                                                                        "(and always at the end)")
     tr.add_argument("--log-every", type=int, default=10, help="write a metrics line every this many steps")
-    tr.add_argument("--shuffle-buffer", type=int, default=1024, help="tuples held for the seeded shuffle")
+    tr.add_argument("--shuffle-buffer", type=positive_int, default=1024, help="tuples held for the seeded shuffle")
     tr.add_argument("--on-bad", choices=("error", "skip"), default="error",
                     help="on a malformed episode: stop with exit code 2 (error), or leave it out and count it (skip)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")

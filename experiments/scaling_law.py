@@ -88,6 +88,8 @@ class SweepConfig:
     stats_split: str = "train"  # NRMSE normalizes with the training split's statistics, as OpenVLA's
 
     def __post_init__(self):
+        if not self.samplers:
+            raise ConfigError(f"need at least one sampler (--samplers, from {','.join(SAMPLERS)})")
         bad = [s for s in self.samplers if s not in SAMPLERS]
         if bad:
             raise ConfigError(f"unknown samplers {bad}; choose from {SAMPLERS}")

@@ -33,7 +33,7 @@ def register(groups) -> None:
             "Run each task's scripted expert on a batch of seeded envs and write the successful episodes "
             "(primary camera image, 7-dim end-effector state, applied 7-dim Bridge action, the task's "
             "instruction) as a tfds RLDS dataset with the Bridge schema: OUT/bridge_dataset/1.0.0, split "
-            "train. Read it with 'rmjax data inspect OUT'."))
+            "train (and split val with --val-episodes). Read it with 'rmjax data inspect OUT'."))
     demos.add_argument("--task", required=True, choices=sorted(TASKS) + ["all"], help="task, or all four")
     demos.add_argument("--episodes", type=int, required=True, help="successful episodes per task")
     demos.add_argument("--val-episodes", type=int, default=0,

@@ -51,6 +51,8 @@ def _cmd_sweep_sim(args: argparse.Namespace) -> int:
 
 
 def register(groups) -> None:
+    from sim_mjx.tasks import TASKS
+
     sweep = groups.add_parser("sweep", help="scaling-law sweeps", description="Scaling-law sweeps with power-law fits.")
     cmds = sweep.add_subparsers(dest="cmd", metavar="SUBCOMMAND", required=True)
     sc = cmds.add_parser(
@@ -89,7 +91,7 @@ def register(groups) -> None:
             "For each K̂ in --k, run the selector closed loop on the same seeded initial states (all envs at once) "
             "and record the success rate with a 95% Wilson interval; fit log f = log a + b log K̂ to the failure "
             "rate f over the K̂ where f > 0. Writes OUT/sim_scaling.json, sim_scaling.png, report.md, config.json."))
-    sim.add_argument("--task", required=True, help="sim_mjx task name")
+    sim.add_argument("--task", required=True, choices=sorted(TASKS), help="one sim_mjx task (the sweep is per task)")
     add_closed_loop_args(sim)
     sim.add_argument("--selector", default="sim-oracle", help="sim-oracle or robomonkey (needs --verifier)")
     sim.add_argument("--k", default="1,2,4,8,16", help="comma-separated candidate counts K̂, increasing")

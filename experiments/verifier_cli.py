@@ -55,6 +55,7 @@ INIT_HINT = ("; --init restores every parameter, adapters included, into the mod
 def _cmd_train(args: argparse.Namespace) -> int:
     import jax
 
+    from data_pipeline import shards
     from data_pipeline.loader import LoaderConfig, load_stats, make_loader
     from rmjax.models.verifier import verifier_preset
     from rmjax.train import TrainConfig, fit, resolved
@@ -70,7 +71,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         base = VerifierConfig.from_dict(read_run_config(args.init)["model"])
     else:
         base = verifier_preset(args.config)
-    model_cfg = config_lib.apply_overrides(base, model_items)
+    model_cfg = config_lib.apply_overrides(base, model_items, prefix="model.")
     size = (model_cfg.vit.image_size, model_cfg.vit.image_size)
     if cfg.groups_per_batch % jax.process_count():
         raise ConfigError(f"groups_per_batch {cfg.groups_per_batch} must divide over {jax.process_count()} processes")
@@ -87,6 +88,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 make_loader(checked)
             except ConfigError as e:
                 raise ConfigError(f"{flag}: {e}") from None
+    groups = sum(e.get("groups", 0) for m in shards.all_manifests(loader.prefs_dir) for e in m["shards"])
+    if cfg.groups_per_batch > groups:  # allowed (a small data-scaling subset on many devices), but said
+        print(f"rmjax: note: groups_per_batch {cfg.groups_per_batch} is more than the {groups} groups in --prefs: "
+              f"every batch repeats groups", file=sys.stderr)
     from rmjax.train import check_checkpoint_fits, checkpoint_steps
 
     # A new run's --init is refused here, before RUN is written, rather than by fit's restore; a
@@ -125,7 +130,8 @@ def register(groups) -> None:
             "error (exit 2). SIGTERM saves a checkpoint and exits 0. Metrics: RUN/metrics.jsonl and TensorBoard "
             "event files in RUN/tensorboard."))
     tr.add_argument("--config", choices=("tiny", "small", "1b", "llava-7b"),
-                    help="model preset (random initial weights); or give --init")
+                    help="model preset, random initial weights: tiny (CPU tests), small, 1b (1.1B parameters, "
+                         "LLaMA-like) or llava-7b (LLaVA-1.5-7B's shapes); or give --init")
     tr.add_argument("--init", metavar="RUN",
                     help="start from the model and weights of RUN's newest checkpoint (a run of 'rmjax convert llava' "
                          "or an earlier training run): its model config, a fresh optimizer and step count; --set "

@@ -77,7 +77,8 @@ def _set(cfg, path: list[str], value: str, full_key: str):
     names = {f.name for f in dataclasses.fields(cfg)}
     head = path[0]
     if head not in names:
-        raise ConfigError(f"--set {full_key}: unknown key; valid keys are: {', '.join(keys(cfg))}")
+        here = full_key[:len(full_key) - len(".".join(path))]  # the path down to this config, as typed
+        raise ConfigError(f"--set {full_key}: unknown key; valid keys are: {', '.join(here + k for k in keys(cfg))}")
     current = getattr(cfg, head)
     if len(path) > 1:
         if current is None:  # an optional group that is off: setting a field turns it on with defaults
@@ -89,13 +90,14 @@ def _set(cfg, path: list[str], value: str, full_key: str):
     return dataclasses.replace(cfg, **{head: _parse(value, _field_types(type(cfg))[head], full_key)})
 
 
-def apply_overrides(cfg, overrides: Sequence[str]):
-    """`cfg` with each `key=value` of `overrides` applied (dotted keys into nested configs)."""
+def apply_overrides(cfg, overrides: Sequence[str], prefix: str = ""):
+    """`cfg` with each `key=value` of `overrides` applied (dotted keys into nested configs); errors
+    name keys as the user typed them, `prefix` first (`model.` for the model's part of `--set`)."""
     for item in overrides:
         if "=" not in item:
-            raise ConfigError(f"--set {item!r}: expected key=value")
+            raise ConfigError(f"--set {prefix}{item!r}: expected key=value")
         key, value = item.split("=", 1)
-        cfg = _set(cfg, key.strip().split("."), value.strip(), key.strip())
+        cfg = _set(cfg, key.strip().split("."), value.strip(), prefix + key.strip())
     return cfg
 
 

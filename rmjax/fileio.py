@@ -13,6 +13,13 @@ from typing import Any
 
 from rmjax.errors import ConfigError
 
+# mkstemp makes files 0600; written files get what open() would give them (0666 less the umask),
+# so others on a shared machine can read configs and reports as they can metrics and shards. The
+# umask is read once, here, before any thread exists (reading it means setting it).
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+FILE_MODE = 0o666 & ~_UMASK
+
 
 def require_folder(path: str, flag: str) -> None:
     """A ConfigError unless `path` (an output folder, given as `flag`) is a folder or can be made one:
@@ -64,6 +71,7 @@ def atomic_write_bytes(path: str, data: bytes) -> None:
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
     try:
+        os.fchmod(fd, FILE_MODE)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

@@ -52,11 +52,14 @@ def load_policy(run_dir: str, step: int | None = None) -> BasePolicySampler:
     try:
         if step not in ckpt.all_steps():  # e.g. a preference folder's pinned step, rotated out since
             raise ConfigError(f"policy run {run_dir!r} has no checkpoint of step {step} (it has "
-                              f"{ckpt.all_steps()}); preferences pinned to it cannot resume: use a new --out "
-                              f"(with --policy-step one of those, or the latest)")
+                              f"{ckpt.all_steps()}): pass --policy-step one of those, or none for the latest "
+                              f"(a preference folder pinned to a step rotated out since cannot resume: use a "
+                              f"new --out)")
         meta = ckpt.meta(step)
         if meta.get("kind") != "base_policy" or "policy" not in meta or "stats" not in meta:
-            raise ConfigError(f"the checkpoint in {folder!r} is not a base policy (kind {meta.get('kind')!r})")
+            raise ConfigError(f"{run_dir!r} is not a base-policy run (its checkpoint in {folder!r} is "
+                              f"{'of kind ' + repr(meta['kind']) if meta.get('kind') else 'of another kind'}): "
+                              f"pass a run of 'rmjax policy train' as --policy")
         config = PolicyConfig.from_dict(meta["policy"])
         stats = ActionStats.from_dict(meta["stats"])
         model = abstract(config)

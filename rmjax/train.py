@@ -512,6 +512,7 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
             if stopping:
                 print(f"rmjax: SIGTERM: saved checkpoint {done} in {run.dir}; rerun the same command to resume",
                       file=sys.stderr)
+                last = {**last, "saved_step": done}  # `step` is the last logged one, its metrics with it
                 break
     finally:
         bar.close()
@@ -576,6 +577,10 @@ def read_run_config(run_dir: str, needs=("model",)) -> dict:
                           f"or 'rmjax convert llava'?")
     resolved = read_json(path, "restore it or make the run again")
     missing = [k for k in needs if k not in resolved] if isinstance(resolved, dict) else list(needs)
+    if missing and "model" in resolved and "converted_from" in resolved:
+        raise ConfigError(f"{run_dir!r} is a converted checkpoint, not yet trained (its config.json lacks {missing}): "
+                          f"train it on preferences first, 'rmjax verifier train --init {run_dir} --prefs PREFS "
+                          f"--run NEW', and pass NEW")
     if missing:
         raise ConfigError(f"{path} lacks {missing}; is {run_dir!r} a verifier run (from 'rmjax verifier train' or "
                           f"'rmjax convert llava'), not a base policy or another folder?")

@@ -19,6 +19,7 @@ def test_every_help_shows_real_defaults_and_plain_text():
     for name, parser in seen.items():
         text = parser.format_help()
         assert "(default: None)" not in text and "%%" not in text, name
+        assert "(default: False)" not in text and "(default: [])" not in text, name  # a switch, an empty list
     # A flag whose help states its fallback shows it once, not also as "(default: None)".
     assert "(default: the task's)" in seen["rmjax eval sim"].format_help()
     # A flag with a real default still shows it.
@@ -48,3 +49,26 @@ def test_every_seed_flag_refuses_what_jax_would_fold_onto_another_seed():
                 action.type(bad)
     with pytest.raises(ConfigError, match=r"train.seed must be in \[0, 2\*\*32\)"):
         TrainConfig(seed=2 ** 32)
+
+
+def test_out_of_memory_is_one_line_and_exit_2_other_crashes_are_not_hidden(monkeypatch, capsys):
+    """A batch or model too big for the machine (XLA's RESOURCE_EXHAUSTED, numpy's MemoryError) is
+    the settings' fault: one line saying what to lower, exit 2. Any other exception is a bug and
+    keeps its traceback."""
+    import pytest
+
+    from experiments import cli, verifier_cli
+
+    for error in (RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 2.2T bytes.\nmore"),
+                  MemoryError()):
+        def fail(args, error=error):
+            raise error
+
+        monkeypatch.setattr(verifier_cli, "_cmd_train", fail)
+        assert cli.main(["verifier", "train", "--prefs", "P", "--run", "R"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("rmjax: error: out of memory (") and "groups_per_batch" in err
+        assert len(err.strip().splitlines()) == 1
+    monkeypatch.setattr(verifier_cli, "_cmd_train", lambda args: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        cli.main(["verifier", "train", "--prefs", "P", "--run", "R"])

@@ -473,6 +473,27 @@ def test_refuses_unknown_tensors_and_existing_runs(hf, tmp_path, capsys):
     assert "image_newline" in _cli_error(capsys, folder, tmp_path / "run")
     _convert(single, tmp_path / "ok", "--tokenizer", "byte")
     assert "already holds a run" in _cli_error(capsys, single, tmp_path / "ok")
+    assert "is not a folder" in _cli_error(capsys, os.path.join(single, "model.safetensors"), tmp_path / "file")
+    # A converted run is not yet a trained verifier: the report says how to train it.
+    from rmjax.train import read_run_config
+
+    with pytest.raises(ConfigError, match="converted checkpoint, not yet trained .* verifier train --init"):
+        read_run_config(str(tmp_path / "ok"), needs=("model", "train", "loader"))
+
+
+def test_a_reward_head_npz_that_is_not_one_is_a_data_error(tmp_path):
+    """Text saved as .npz, and an .npz of Python objects (which numpy will not unpickle): DataErrors
+    naming the file (they were numpy tracebacks), beside a good one that loads."""
+    from rmjax.convert.llava import load_reward_head
+    from rmjax.errors import DataError
+
+    (tmp_path / "text.npz").write_text("garbage")
+    np.savez(tmp_path / "objects.npz", weight=np.array([{"w": 1}], dtype=object))
+    for name in ("text.npz", "objects.npz"):
+        with pytest.raises(DataError, match=f"{name}: not a readable .npz of arrays"):
+            load_reward_head(str(tmp_path / name), 4)
+    np.savez(tmp_path / "good.npz", weight=np.ones((1, 4), np.float32))
+    assert load_reward_head(str(tmp_path / "good.npz"), 4)[0].shape == (4, 1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -550,6 +571,9 @@ def test_verifier_train_refuses_bad_runs_folders_and_values_before_writing(tmp_p
     assert main(argv + ["--config", "tiny"]) == 2 and "--prefs: preference folder" in capsys.readouterr().err
     assert main(argv + ["--config", "tiny", "--set", "optim.lr=nan"]) == 2
     assert "optim.lr=nan: expected a finite number" in capsys.readouterr().err
+    # Unknown keys are named as typed, with the valid ones listed the same way.
+    assert main(argv + ["--config", "tiny", "--set", "model.decoder.foo=1"]) == 2
+    assert "--set model.decoder.foo: unknown key; valid keys are: model.decoder.vocab_size" in capsys.readouterr().err
     from test_verifier_report import make_prefs
 
     good = make_prefs(str(tmp_path / "prefs"), groups=2)

@@ -255,23 +255,6 @@ def test_loader_tokens_match_the_action_vocabulary(debug_prefs):
 
 # ---- bad input -------------------------------------------------------------------------------------
 
-def test_a_batch_larger_than_the_groups_there_are_is_refused_up_front(debug_prefs):
-    """One pass would make no batch, repeated passes a batch of copies (100,000 groups ran a host out
-    of memory after minutes); a held-out loader pads instead, so it may ask for more."""
-    n = summarize_prefs(debug_prefs)["groups"]
-    for epochs in (1, None):
-        with pytest.raises(ConfigError, match=f"groups_per_batch {n + 1} is more than the {n} groups there are"):
-            make_loader(LoaderConfig(debug_prefs, groups_per_batch=n + 1, image_size=(8, 8), num_epochs=epochs,
-                                     process_index=0, process_count=1))
-    with pytest.raises(ConfigError, match=f"more than the {n // 2} groups this process reads"):
-        make_loader(LoaderConfig(debug_prefs, groups_per_batch=n // 2 + 1, image_size=(8, 8), process_index=1,
-                                 process_count=2))
-    assert len(next(iter(make_loader(LoaderConfig(debug_prefs, groups_per_batch=n, image_size=(8, 8), num_epochs=1,
-                                                  process_index=0, process_count=1))))["valid"]) == n
-    padded = make_loader(LoaderConfig(debug_prefs, groups_per_batch=n + 1, image_size=(8, 8), pad_last=True,
-                                      drop_remainder=False, shuffle=False, process_index=0, process_count=1))
-    assert len(next(iter(padded))["valid"]) == n + 1
-
 def _loader_on(out):
     return make_loader(LoaderConfig(out, groups_per_batch=2, image_size=(8, 8), process_index=0, process_count=1))
 
@@ -385,6 +368,16 @@ def test_generation_with_a_trained_base_policy(bridge_debug_dir, tmp_path, capsy
     for g in groups:  # no exact duplicate kept twice, whatever the policy repeats
         kept = g["actions"][g["valid"]]
         assert len({tuple(a) for a in kept}) == len(kept)
+    # Bad input into a new folder names what to fix and leaves no pin or config behind (a pin left
+    # by a refused --policy-step would have held the corrected rerun to the wrong step).
+    for extra, message in ((["--stats-split", "nope"], "no split 'nope'"), (["--image-key", "image_9"], "image_9"),
+                           (["--policy-step", "99"], "pass --policy-step one of those"),
+                           (["--process-id", "5", "--num-processes", "2"], "5 (--process-id) is outside 0..1")):
+        bad = tmp_path / "bad"
+        assert cli.main(["prefs", "generate", "--data-dir", bridge_debug_dir, "--policy", run, "--no-progress",
+                         "--out", str(bad), *extra]) == 2
+        assert message in capsys.readouterr().err
+        assert not (bad / "policy_pin.json").exists() and not (bad / "config.json").exists()
 
 
 def test_loader_under_jax_distributed_shards_by_process(debug_prefs, tmp_path):

@@ -84,12 +84,13 @@ def test_policy_samplers_need_a_policy(bridge_debug_dir, tmp_path, capsys):
     assert "need --policy" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("flag,value", [("--max-samples", "1"), ("--bootstrap", "0"), ("--temperature", "-1")])
+@pytest.mark.parametrize("flag,value", [("--max-samples", "1"), ("--bootstrap", "0"), ("--temperature", "-1"),
+                                        ("--samplers", ",")])
 def test_settings_the_fit_cannot_use_are_exit_2_before_sampling(bridge_debug_dir, tmp_path, capsys, flag, value):
     # These once crashed in the fit, after the whole sweep had run, with nothing written.
     assert cli.main(["sweep", "scaling", "--data-dir", bridge_debug_dir, "--samplers", "random", flag, value,
                      "--out", str(tmp_path / "o"), "--no-progress"]) == 2
-    assert "need " in capsys.readouterr().err and not (tmp_path / "o" / "scaling.json").exists()
+    assert "need " in capsys.readouterr().err and not (tmp_path / "o").exists()
 
 
 class _OneActionPerCall:

@@ -88,15 +88,17 @@ def test_kill_9_resume_reaches_the_same_parameters(prefs, reference, tmp_path):
 def test_sigterm_saves_and_exits_zero_then_resumes(prefs, tmp_path):
     out = str(tmp_path / "run")
     proc = subprocess.Popen([sys.executable, DRIVER, prefs, out, "40", "--sleep", "0.15"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None and not steps_saved(out):
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=120)
+    printed, err = proc.communicate(timeout=120)
     assert proc.returncode == 0 and "SIGTERM" in err
     stopped = max(steps_saved(out))
     assert 2 <= stopped < 40
+    # The summary's metrics are of the last logged step; it says which step was saved beside them.
+    assert json.loads(printed.strip().splitlines()[-1])["saved_step"] == stopped
     run(prefs, out, 40)
     assert max(steps_saved(out)) == 40
 
@@ -532,3 +534,17 @@ def test_checkpoints_of_replicated_and_sharded_arrays_read_back_exactly(tmp_path
     for k, v in host.items():
         np.testing.assert_array_equal(np.asarray(back[k]), v.astype(np.float32), err_msg=k)
         assert back[k].sharding == state[k].sharding, k
+
+
+def test_atomically_written_files_get_the_mode_open_would_give_them(tmp_path):
+    """mkstemp's 0600 made every config.json, manifest and report unreadable to others on a shared
+    machine, unlike metrics.jsonl and the shards beside them."""
+    import stat
+
+    from rmjax.fileio import FILE_MODE, atomic_write_json
+
+    atomic_write_json(str(tmp_path / "config.json"), {"a": 1})
+    with open(tmp_path / "plain.txt", "w") as f:
+        f.write("x")
+    mode = lambda name: stat.S_IMODE(os.stat(tmp_path / name).st_mode)  # noqa: E731
+    assert mode("config.json") == mode("plain.txt") == FILE_MODE

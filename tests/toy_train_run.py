@@ -4,6 +4,7 @@
 """
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -64,10 +65,11 @@ def main():
     loader = LoaderConfig(args.prefs, groups_per_batch=8, image_size=(8, 8), vocab_size=toy_reward.V, seed=1,
                           num_epochs=None, process_index=0, process_count=1)
     try:
-        fit(task, cfg, args.run, resolved(cfg, loader=loader), lambda: iter(make_loader(loader)), progress=False)
+        last = fit(task, cfg, args.run, resolved(cfg, loader=loader), lambda: iter(make_loader(loader)), progress=False)
     except UserError as e:
         print(f"rmjax: error: {e}", file=sys.stderr)
         return EXIT_USER_ERROR
+    print(json.dumps(last))
     return 0
 
 

@@ -42,6 +42,7 @@ import os
 import re
 import shlex
 import shutil
+import zipfile
 from typing import Any, Callable
 
 import numpy as np
@@ -165,8 +166,11 @@ def load_reward_head(path: str, width: int) -> tuple[np.ndarray, np.ndarray]:
     if not os.path.isfile(path):
         raise ConfigError(f"reward head file {path!r} does not exist")
     if path.endswith(".npz"):
-        with np.load(path) as f:
-            tensors = {k: f[k] for k in f.files}
+        try:
+            with np.load(path) as f:
+                tensors = {k: f[k] for k in f.files}
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:  # not an npz, or one holding objects
+            raise DataError(f"not a readable .npz of arrays ({e})", source=path) from None
     else:
         file = SafetensorsFile(path)
         tensors = {k: file.read(k) for k in file.entries}
@@ -216,6 +220,9 @@ def verifier_config(hf_dir: str, *, tokenizer: str = "auto", lora=None, dtype: s
     """The `VerifierConfig` of the checkpoint in `hf_dir` (and the parsed `config.json`)."""
     from rmjax.models.verifier import VerifierConfig
 
+    if not os.path.isdir(hf_dir):
+        raise ConfigError(f"--hf-dir {hf_dir!r} is not a folder (a Hugging Face checkpoint folder: config.json and "
+                          f"*.safetensors, as saved by save_pretrained)")
     where = os.path.join(hf_dir, "config.json")
     hf = hf_config.read_json(where, "checkpoint config")
     hf_config.check_architecture(hf, where)
