@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from rmjax.actions import ActionStats
 from rmjax.errors import ConfigError, DataError, UserError
-from rmjax.fileio import FILE_MODE, atomic_write_json, read_config, read_json, require_folder
+from rmjax.fileio import atomic_write_json, read_config, read_json, require_folder, set_file_mode
 from rmjax.instructions import DEFAULT_MAX_LEN, encode_instructions
 from rmjax.samplers import Sampler
 from data_pipeline import shards
@@ -101,7 +101,9 @@ class PrefsConfig:
                             seed=self.seed, process_index=process_index, process_count=self.num_processes)
 
 
-PREFS_KEYS = frozenset(f.name for f in dataclasses.fields(PrefsConfig))  # what OUT/config.json may hold
+# What OUT/config.json may hold: the config, and what experiments.data_scaling adds to a subset's.
+PREFS_KEYS = frozenset(f.name for f in dataclasses.fields(PrefsConfig)) | {"subset_of", "records_sha256",
+                                                                            "comparison_budget"}
 POLICY_PIN_FILE = "policy_pin.json"  # the policy step the first process to start claimed (pin_policy_step)
 DATASET_FILE = "dataset.json"  # the input's identity (data_pipeline.stats.dataset_identity), checked on resume
 
@@ -128,7 +130,7 @@ def pin_policy_step(cfg: PrefsConfig, out: str) -> PrefsConfig:
     pin = os.path.join(out, POLICY_PIN_FILE)
     claim = {"policy": cfg.policy, "policy_step": latest_policy_step(cfg.policy)}
     fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{POLICY_PIN_FILE}.")
-    os.fchmod(fd, FILE_MODE)
+    set_file_mode(fd)
     with os.fdopen(fd, "w") as f:
         json.dump(claim, f)
     try:
@@ -312,7 +314,9 @@ def generate(cfg: PrefsConfig, out: str, process_index: int, make_sampler: Calla
     except UserError:
         # Bad input in a new folder: the pin this call made goes too, so a corrected rerun (say,
         # another --policy-step) is not held to it. Once config.json exists the config pins the step.
-        if pinned_here and not os.path.exists(os.path.join(out, "config.json")) and os.path.exists(pin):
+        # One process only: of several, one that lost the claim to a peer would remove the peer's pin.
+        if (pinned_here and cfg.num_processes == 1 and not os.path.exists(os.path.join(out, "config.json"))
+                and os.path.exists(pin)):
             os.unlink(pin)
         raise
     if not resuming:

@@ -145,9 +145,9 @@ class _Slice:
             return self.source[self.lo + i]
         except (RuntimeError, OSError) as e:  # a damaged chunk: the size check cannot see an edit in place
             raise DataError(f"preference shard {shards.locate_record(self.prefs_dir, self.lo + i)} cannot be read "
-                            f"({e}); rerun 'rmjax prefs generate' with the flags in its config.json (it checks "
-                            f"every shard's checksum and regenerates from the damaged one on) or copy the folder "
-                            f"again") from None
+                            f"({e}); rerun the command that wrote it ('rmjax prefs generate' with the flags in its "
+                            f"config.json, or experiments.data_scaling for a subset: both check every shard's "
+                            f"checksum and write a damaged one again), or copy the folder again") from None
 
     def __repr__(self):  # grain checks a restored iterator's source by its repr
         return f"_Slice({self.source!r}, lo={self.lo}, hi={self.hi})"

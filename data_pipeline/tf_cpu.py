@@ -7,10 +7,9 @@ from __future__ import annotations
 
 import os
 
-# Before TensorFlow loads: its C++ logs off (a damaged record's DATA_LOSS warning, say, comes back
-# as the exception our one-line error names), and oneDNN's reordered float math off, which also
+# Before TensorFlow loads: C++ info logs off, and oneDNN's reordered float math off, which also
 # silences its start-up banner (stderr carries only our one-line errors).
-os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")
 
 import tensorflow as tf  # noqa: E402

@@ -98,7 +98,7 @@ RESERVE_S = 45.0  # seconds of --budget kept for each job still to come (a peer,
 # Jobs that cannot finish in RESERVE_S at paper scale, so are not started with less than this left:
 # each builds llava-7b (scoring: also in fp32 for its check) and compiles several of its programs.
 # Estimates, not measurements (BENCHMARKS.md: about 380 s for the score path with its peer).
-MIN_JOB_S = {"score": 240.0, "train_lora": 240.0}
+MIN_JOB_S = {"score": 240.0, "train_lora": 240.0, "peer_forward": 120.0, "peer_train_llava-7b_r512": 150.0}
 
 # Vendor figures (dense, no sparsity). fp32 = non-tensor-core FMA throughput.
 PEAKS = {
@@ -1080,16 +1080,21 @@ def main(argv=None) -> int:
         try:
             for j, (name, cmd) in enumerate(plan[path]):
                 later = len(plan[path]) - j - 1 + sum(len(plan[q]) for q in only[i + 1:])
+                first = plan[path][0][0]
+                if j and "result" not in entry["jobs"][first]:
+                    entry["jobs"][name] = {"command": " ".join(cmd), "skipped": True,
+                                           "error": f"skipped: {first} has no result, and a peer alone makes no row"}
+                    continue
                 timeout = args.timeout
                 if deadline is not None:
                     left = deadline - time.perf_counter() - 15 - RESERVE_S * later
                     timeout = left if timeout is None else min(timeout, left)
-                    need = RESERVE_S if args.quick else MIN_JOB_S.get(name, RESERVE_S)
-                    if timeout < need or entry["jobs"].get(plan[path][0][0], {}).get("skipped"):
-                        entry["jobs"][name] = {"command": " ".join(cmd), "skipped": True,
-                                               "error": f"skipped: --budget spent ({max(timeout, 0):.0f} s left "
-                                                        f"for it, it needs {need:.0f} s)"}
-                        continue
+                need = RESERVE_S if args.quick else MIN_JOB_S.get(name, RESERVE_S)
+                if timeout is not None and timeout < need:
+                    entry["jobs"][name] = {"command": " ".join(cmd), "skipped": True,
+                                           "error": f"skipped: --budget spent or --timeout too short "
+                                                    f"({max(timeout, 0):.0f} s for it, it needs {need:.0f} s)"}
+                    continue
                 entry["jobs"][name] = run_job(name, cmd, args.out, timeout, tick=tick)
                 save()
             entry["rows"] = ROWS[path]({n: j for n, j in entry["jobs"].items()}, peak)

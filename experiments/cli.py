@@ -81,12 +81,13 @@ def main(argv: list[str] | None = None) -> int:
               f"permissions)", file=sys.stderr)
         return EXIT_USER_ERROR
     except Exception as e:  # noqa: BLE001 -- (last) out of memory: the settings do not fit this machine
-        if not (isinstance(e, MemoryError) or "RESOURCE_EXHAUSTED" in str(e)):
+        # Only an allocator's: absl and TensorStore also say RESOURCE_EXHAUSTED for a full disk or
+        # too many open files, which keep their traceback.
+        if not (isinstance(e, MemoryError) or "out of memory" in str(e).lower()):
             raise
         first = (str(e).strip().splitlines() or [type(e).__name__])[0][:300]
-        print(f"rmjax: error: out of memory ({first}); lower the batch (verifier train: --set groups_per_batch=N, "
-              f"prefs generate: --batch-size) or the model size, or turn on remat (--set model.remat=true)",
-              file=sys.stderr)
+        print(f"rmjax: error: out of memory ({first}); lower the batch or the model size (verifier train: "
+              f"--set groups_per_batch=N or --set model.remat=true; prefs generate: --batch-size N)", file=sys.stderr)
         return EXIT_USER_ERROR
 
 

@@ -95,7 +95,7 @@ def apply_overrides(cfg, overrides: Sequence[str], prefix: str = ""):
     name keys as the user typed them, `prefix` first (`model.` for the model's part of `--set`)."""
     for item in overrides:
         if "=" not in item:
-            raise ConfigError(f"--set {prefix}{item!r}: expected key=value")
+            raise ConfigError(f"--set {prefix + item!r}: expected key=value")
         key, value = item.split("=", 1)
         cfg = _set(cfg, key.strip().split("."), value.strip(), prefix + key.strip())
     return cfg

@@ -21,6 +21,15 @@ os.umask(_UMASK)
 FILE_MODE = 0o666 & ~_UMASK
 
 
+def set_file_mode(fd: int) -> None:
+    """FILE_MODE on an open file; where the filesystem refuses modes (some FUSE and CIFS mounts) the
+    file keeps mkstemp's, as before."""
+    try:
+        os.fchmod(fd, FILE_MODE)
+    except OSError:
+        pass
+
+
 def require_folder(path: str, flag: str) -> None:
     """A ConfigError unless `path` (an output folder, given as `flag`) is a folder or can be made one:
     refused when it or the nearest existing folder above it is a file, or that folder is not writable,
@@ -71,7 +80,7 @@ def atomic_write_bytes(path: str, data: bytes) -> None:
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
     try:
-        os.fchmod(fd, FILE_MODE)
+        set_file_mode(fd)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

@@ -576,7 +576,9 @@ def read_run_config(run_dir: str, needs=("model",)) -> dict:
         raise ConfigError(f"run {run_dir!r} has no config.json; is it a folder written by 'rmjax verifier train' "
                           f"or 'rmjax convert llava'?")
     resolved = read_json(path, "restore it or make the run again")
-    missing = [k for k in needs if k not in resolved] if isinstance(resolved, dict) else list(needs)
+    if not isinstance(resolved, dict):
+        raise ConfigError(f"{path} is not a JSON object but a {type(resolved).__name__}; restore it or make the run again")
+    missing = [k for k in needs if k not in resolved]
     if missing and "model" in resolved and "converted_from" in resolved:
         raise ConfigError(f"{run_dir!r} is a converted checkpoint, not yet trained (its config.json lacks {missing}): "
                           f"train it on preferences first, 'rmjax verifier train --init {run_dir} --prefs PREFS "

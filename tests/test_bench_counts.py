@@ -312,7 +312,7 @@ def test_suite_budget_keeps_time_for_the_jobs_to_come_and_a_new_machine_keeps_th
     def run_job(name, cmd, out, timeout, tick=None):
         limits[name] = timeout
         clock[0] += spend[name]
-        return {"rc": 0, "seconds": spend[name]}
+        return {"rc": 0, "seconds": spend[name], "result": {}}
 
     monkeypatch.setattr(bench_suite, "run_job", run_job)
     monkeypatch.setitem(bench_suite.ROWS, "score", lambda jobs, peak: [])
@@ -325,7 +325,7 @@ def test_suite_budget_keeps_time_for_the_jobs_to_come_and_a_new_machine_keeps_th
     assert limits == {"score_0": 150, "train_0": 70, "train_1": 300 - 180 - 15}
     bench = json.loads((out / "bench.json").read_text())
     assert set(bench["paths"]) == {"score", "train"} and bench["device"]["device_kind"] == "card B"
-    assert bench["paths"]["score"]["jobs"]["score_1"]["error"].startswith("skipped: --budget spent (25 s left")
+    assert bench["paths"]["score"]["jobs"]["score_1"]["error"].startswith("skipped: --budget spent or --timeout too short (25 s for it")
     kept = [p for p in out.iterdir() if p.name.startswith("bench.") and p.name not in ("bench.json", "bench.md")]
     assert len(kept) == 1 and json.loads(kept[0].read_text()) == old
 
@@ -435,7 +435,7 @@ def test_a_job_that_cannot_finish_is_skipped_with_its_path_and_the_budget_counts
     def run_job(name, cmd, out, timeout, tick=None):
         limits[name] = timeout
         clock[0] += spend[name]
-        return {"rc": 0, "seconds": spend[name]}
+        return {"rc": 0, "seconds": spend[name], "result": {}}
 
     monkeypatch.setattr(bench_suite, "run_job", run_job)
     for path in names:
@@ -445,8 +445,8 @@ def test_a_job_that_cannot_finish_is_skipped_with_its_path_and_the_budget_counts
     assert bench_suite.main(["--out", str(out), "--only", "train,score", "--budget", "540", "--since", since]) == 0
     assert limits == {"train": 360, "peer_train_1b_r0": 540 - 30 - 350 - 15 - 2 * 45}
     jobs = json.loads((out / "bench.json").read_text())["paths"]["score"]["jobs"]
-    assert jobs["score"]["skipped"] and "70 s left for it, it needs 240 s" in jobs["score"]["error"]
-    assert jobs["peer_forward"]["skipped"]
+    assert jobs["score"]["skipped"] and "70 s for it, it needs 240 s" in jobs["score"]["error"]
+    assert jobs["peer_forward"]["skipped"] and "score has no result" in jobs["peer_forward"]["error"]
 
 
 def test_a_device_that_cannot_be_queried_runs_nothing_and_keeps_the_table(tmp_path, monkeypatch):

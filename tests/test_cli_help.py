@@ -72,3 +72,10 @@ def test_out_of_memory_is_one_line_and_exit_2_other_crashes_are_not_hidden(monke
     monkeypatch.setattr(verifier_cli, "_cmd_train", lambda args: 1 / 0)
     with pytest.raises(ZeroDivisionError):
         cli.main(["verifier", "train", "--prefs", "P", "--run", "R"])
+    # TensorStore's RESOURCE_EXHAUSTED for a file limit (or a full disk) is not memory: not relabelled.
+    def files(args):
+        raise ValueError("RESOURCE_EXHAUSTED: Failed to open directory: Too many open files [os_error_code='24']")
+
+    monkeypatch.setattr(verifier_cli, "_cmd_train", files)
+    with pytest.raises(ValueError, match="Too many open files"):
+        cli.main(["verifier", "train", "--prefs", "P", "--run", "R"])

@@ -43,9 +43,16 @@ def test_two_sizes_end_to_end(tmp_path, capsys):
     md = open(os.path.join(out, "report.md")).read()
     assert "| 1000 (capped) | 16 | 96 | 2 |" in md and "python -m experiments.data_scaling" in md
 
-    # Rerunning the same command resumes: nothing is trained or measured again, the numbers are the same.
+    # Rerunning the same command resumes: nothing is trained or measured again, the numbers are the same;
+    # a subset shard damaged in place (its size kept) is written again, as the loader's error says.
+    from damage import flip_middle_bytes
+
+    subset_shard = shards.shard_paths(os.path.join(out, "prefs-20"))[0]
+    intact = shards.file_sha256(subset_shard)
+    flip_middle_bytes(subset_shard)
     mtimes = {p["run"]: os.path.getmtime(os.path.join(p["run"], "metrics.jsonl")) for p in result["points"]}
     assert data_scaling.main(argv) == 0
+    assert shards.file_sha256(subset_shard) == intact
     assert capsys.readouterr().err.count("measured before") == 2
     with open(os.path.join(out, "data_scaling.json")) as f:
         again = json.load(f)

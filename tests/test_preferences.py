@@ -378,6 +378,15 @@ def test_generation_with_a_trained_base_policy(bridge_debug_dir, tmp_path, capsy
                          "--out", str(bad), *extra]) == 2
         assert message in capsys.readouterr().err
         assert not (bad / "policy_pin.json").exists() and not (bad / "config.json").exists()
+    # One that fails after the latest step was pinned: the policy's newest checkpoint is damaged.
+    damaged = tmp_path / "damaged_policy"
+    shutil.copytree(run, damaged)
+    for meta in glob.glob(str(damaged / "checkpoints" / "30" / "meta" / "*")):
+        with open(meta, "w") as f:
+            f.write("garbage")
+    assert cli.main(["prefs", "generate", "--data-dir", bridge_debug_dir, "--policy", str(damaged), "--no-progress",
+                     "--out", str(bad)]) == 2
+    assert "the checkpoint is damaged" in capsys.readouterr().err and not (bad / "policy_pin.json").exists()
 
 
 def test_loader_under_jax_distributed_shards_by_process(debug_prefs, tmp_path):

@@ -1,5 +1,6 @@
 """The offline verifier report: metric cases by hand, selection-ablation invariants, the command end to end."""
 
+import glob
 import io
 import json
 import os
@@ -363,6 +364,7 @@ def _resized_verifier(d):
     ("missing_verifier", "does not exist"),
     ("policy_as_verifier", "no config.json"),
     ("vocab", "embed_tokens"),
+    ("no_metadata", "has readable metadata"),  # was let through, to fail inside orbax's restore
     ("empty_prefs", "no complete preference shards"),
     ("missing_policy", "does not exist"),
     ("training_groups", "is the training folder itself; pass preferences it was not trained on"),
@@ -376,6 +378,13 @@ def test_bad_input_is_exit_2_naming_what(fixture_dirs, case, message, capsys):
         verifier = policy
     elif case == "vocab":
         verifier = _resized_verifier(d)
+    elif case == "no_metadata":
+        verifier = str(d["root"] / "v_no_metadata")
+        if not os.path.exists(verifier):
+            shutil.copytree(d["verifier"], verifier)
+            for meta in glob.glob(os.path.join(verifier, "checkpoints", "*", "state", "_METADATA")):
+                with open(meta, "w") as f:
+                    f.write("{not json")
     elif case == "training_groups":  # its own training folder given as held out
         prefs = d["prefs"]
     elif case == "empty_prefs":
