@@ -334,6 +334,8 @@ def _save_step0(folder: str, state, meta: dict) -> None:
     import jax
     import orbax.checkpoint as ocp
 
+    from rmjax.orbax_quiet import orbax_warnings_off
+
     registry = ocp.type_handlers.create_type_handler_registry(
         (np.ndarray, ocp.type_handlers.NumpyHandler(deepcopy_host_arrays=False)),
         (jax.Array, ocp.type_handlers.ArrayHandler()))  # unused; registered so orbax does not warn
@@ -341,7 +343,8 @@ def _save_step0(folder: str, state, meta: dict) -> None:
                 "meta": ocp.JsonCheckpointHandler()}
     save_args = jax.tree.map(lambda _: ocp.SaveArgs(chunk_byte_size=16 * 2 ** 20), state)
     options = ocp.CheckpointManagerOptions(enable_async_checkpointing=False)
-    with ocp.CheckpointManager(folder, options=options, item_handlers=handlers) as manager:
+    # orbax warns it skips merging OCDBT checkpoints: this layout is non-OCDBT on purpose (see above).
+    with orbax_warnings_off(), ocp.CheckpointManager(folder, options=options, item_handlers=handlers) as manager:
         manager.save(0, args=ocp.args.Composite(state=ocp.args.PyTreeSave(state, save_args=save_args),
                                                 meta=ocp.args.JsonSave(meta)), force=True)
         manager.wait_until_finished()
