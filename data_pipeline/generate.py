@@ -166,17 +166,6 @@ def check_config(cfg: PrefsConfig, out: str) -> bool:
     return True
 
 
-def _verified_prefix(out: str, manifest: dict) -> list[dict]:
-    """The listed shards that still exist with their recorded checksum, up to the first that does not."""
-    kept = []
-    for entry in manifest["shards"]:
-        path = os.path.join(out, entry["file"])
-        if not os.path.exists(path) or shards.file_sha256(path) != entry["sha256"]:
-            break
-        kept.append(entry)
-    return kept
-
-
 def _chunks(items: Iterator, size: int) -> Iterator[list]:
     while True:
         chunk = list(itertools.islice(items, size))
@@ -328,9 +317,10 @@ def generate(cfg: PrefsConfig, out: str, process_index: int, make_sampler: Calla
     mpath = shards.manifest_path(out, process_index, cfg.num_processes)
     manifest = shards.load_manifest(mpath) or {"process_index": process_index, "num_processes": cfg.num_processes,
                                                "shards": [], "complete": False}
-    if manifest["complete"] and _verified_prefix(out, manifest) == manifest["shards"]:
+    intact = shards.verified_prefix(out, manifest)  # every shard read and hashed: once
+    if manifest["complete"] and intact == manifest["shards"]:
         return manifest
-    manifest["shards"] = _verified_prefix(out, manifest)
+    manifest["shards"] = intact
     manifest["complete"] = False
     for stray in shards.stray_temporaries(out, process_index, cfg.num_processes):
         os.unlink(stray)

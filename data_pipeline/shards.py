@@ -172,6 +172,17 @@ def loadable_shard_paths(out: str) -> list[str]:
     return paths
 
 
+def verified_prefix(out: str, manifest: dict) -> list[dict]:
+    """The manifest's shards that still exist with their recorded checksum, up to the first that does not."""
+    kept = []
+    for entry in manifest["shards"]:
+        path = os.path.join(out, entry["file"])
+        if not os.path.exists(path) or file_sha256(path) != entry["sha256"]:
+            break
+        kept.append(entry)
+    return kept
+
+
 def locate_record(out: str, index: int) -> str:
     """Which shard of `out` holds record `index` of `loadable_shard_paths(out)` in order, and where:
     "FILE, record J" (the folder alone where a manifest does not count its groups)."""

@@ -1078,9 +1078,9 @@ def main(argv=None) -> int:
         bench["paths"][path] = entry  # saved after every job: rows come when the path is done
         t0 = time.perf_counter()
         try:
+            first = plan[path][0][0]
             for j, (name, cmd) in enumerate(plan[path]):
                 later = len(plan[path]) - j - 1 + sum(len(plan[q]) for q in only[i + 1:])
-                first = plan[path][0][0]
                 if j and "result" not in entry["jobs"][first]:
                     entry["jobs"][name] = {"command": " ".join(cmd), "skipped": True,
                                            "error": f"skipped: {first} has no result, and a peer alone makes no row"}

@@ -122,9 +122,8 @@ def write_subset(prefs: str, out: str, records: list[bytes], counts: np.ndarray,
         if {k: old.get(k) for k in source} != source:
             raise ConfigError(f"{out} holds a subset of {old.get('subset_of')!r} with other records than this "
                               f"command selects from {prefs!r} (other --prefs or --seed?); use a new --out")
-        intact = all(os.path.exists(os.path.join(out, e["file"])) and shards.file_sha256(os.path.join(out, e["file"]))
-                     == e["sha256"] for e in existing.get("shards", []))
-        if existing.get("complete") and intact:  # a damaged shard is written again below
+        # A damaged shard is written again below.
+        if existing.get("complete") and shards.verified_prefix(out, existing) == existing["shards"]:
             return summary
     os.makedirs(out, exist_ok=True)
     name = shards.shard_name(0, 1, 0)

@@ -64,9 +64,7 @@ def read_config(path: str, keys, what: str) -> dict:
     older version's may lack some). One that is not an object, or has keys of another command's
     config (a policy run's given for a verifier run's, a report's for a run's), is a ConfigError
     naming them, rather than a traceback or a page-long diff later; `what` says what to do."""
-    recorded = read_json(path, what)
-    if not isinstance(recorded, dict):
-        raise ConfigError(f"{path} is not a JSON object but a {type(recorded).__name__}; {what}")
+    recorded = read_json_object(path, what)
     foreign = sorted(set(recorded) - set(keys))
     if foreign or not recorded:
         listed = ", ".join(foreign[:4]) + (", ..." if len(foreign) > 4 else "")
@@ -126,6 +124,14 @@ def append_json_line(path: str, record: dict) -> None:
     with open(path, "a") as f:
         f.write(json.dumps(record) + "\n")
         f.flush()
+
+
+def read_json_object(path: str, what: str = "") -> dict:
+    """`read_json` of a file that must hold a JSON object (a config), else a ConfigError naming it."""
+    data = read_json(path, what)
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path} is not a JSON object but a {type(data).__name__}{f'; {what}' if what else ''}")
+    return data
 
 
 def read_json_lines(path: str) -> list[dict]:

@@ -39,8 +39,8 @@ from tqdm import tqdm
 from rmjax import config as config_lib
 from rmjax.checkpoint import check_shapes, checkpoint_manager, item_metadata_tree, tree_shapes
 from rmjax.errors import ConfigError, DataError, NonFiniteLoss, UserError, brief
-from rmjax.fileio import (append_json_line, atomic_write_bytes, atomic_write_text, read_config, read_json,
-                          read_json_lines, require_folder, truncate_json_lines)
+from rmjax.fileio import (append_json_line, atomic_write_bytes, atomic_write_text, read_config,
+                          read_json_lines, read_json_object, require_folder, truncate_json_lines)
 from rmjax.losses import grouped_margin_bradley_terry, rmse_regression
 from rmjax.sharding import batch_sharding, make_mesh, state_shardings
 
@@ -575,9 +575,7 @@ def read_run_config(run_dir: str, needs=("model",)) -> dict:
     if not os.path.exists(path):
         raise ConfigError(f"run {run_dir!r} has no config.json; is it a folder written by 'rmjax verifier train' "
                           f"or 'rmjax convert llava'?")
-    resolved = read_json(path, "restore it or make the run again")
-    if not isinstance(resolved, dict):
-        raise ConfigError(f"{path} is not a JSON object but a {type(resolved).__name__}; restore it or make the run again")
+    resolved = read_json_object(path, "restore it or make the run again")
     missing = [k for k in needs if k not in resolved]
     if missing and "model" in resolved and "converted_from" in resolved:
         raise ConfigError(f"{run_dir!r} is a converted checkpoint, not yet trained (its config.json lacks {missing}): "
