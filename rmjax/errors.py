@@ -45,7 +45,7 @@ class DataError(UserError):
         self.step = step
         self.feature = feature
         self.source = source
-        where = [f"{k}={v}" for k, v in (("dataset", source), ("split", split), ("episode", episode),
+        where = [f"{k}={v}" for k, v in (("source", source), ("split", split), ("episode", episode),
                                           ("step", step), ("feature", feature)) if v is not None]
         super().__init__(f"{' '.join(where)}: {problem}" if where else problem)
 
