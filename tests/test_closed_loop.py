@@ -145,3 +145,60 @@ def test_eval_and_sim_sweep_write_results_then_config_with_provenance(tmp_path, 
     assert json.loads((sweep_out / "sim_scaling.json").read_text())["k"] == [8, 16]
     assert "## How this report was produced" in (sweep_out / "report.md").read_text()
     assert json.loads((sweep_out / "config.json").read_text())["ks"] == [8, 16]
+
+
+def test_run_task_steps_every_selector_from_the_same_starts_and_counts_the_last_states(monkeypatch):
+    """The closed loop itself, against a direct rollout: every selector starts from the task's seeded
+    states, the policy sees the rendered frame, the EEF state and the encoded instruction, runs the
+    horizon, and the success rule is read once on the last states. The policy is a deterministic
+    stand-in (so "greedy" and "sample" must act alike), and the success rule is wrapped to record the
+    states it is given and to mark every other env a success, so the count is not trivially zero."""
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.closed_loop import run_task
+    from rmjax.instructions import encode_instructions
+    from sim_mjx.env import make_env
+    from sim_mjx.tasks import TASK_NAMES
+
+    task, envs, seed, horizon = "put_carrot_on_plate", 3, 5, 3
+    env = make_env(task)
+
+    def act(image, state):  # [B, H, W, 3] uint8, [B, 7] -> [B, 7]: depends on both inputs
+        bright = image.astype(jnp.float32).mean(axis=(1, 2, 3)) / 255.0
+        a = jnp.zeros((state.shape[0], 7)).at[:, 0].set(0.03 * bright).at[:, 1].set(-0.3 * state[:, 1])
+        return a.at[:, 2].set(-0.01).at[:, 6].set(1.0)
+
+    seen_instructions = []
+
+    class StandIn:
+        image_size, instruction_len, stats = (env.config.image_size,) * 2, 24, BRIDGE_V2_STATS
+
+        def sample(self, rng, obs, instructions, n, temperature):
+            seen_instructions.append(instructions)
+            return jnp.repeat(act(obs["image"], obs["state"])[:, None], n, axis=1)
+
+    recorded = []
+
+    def success(state):
+        recorded.append(state)
+        return jnp.arange(state.target_pos.shape[0]) % 2 == 0
+
+    monkeypatch.setitem(env.__dict__, "jit", env.jit._replace(success=success))
+    cfg = EvalConfig(tasks=(task,), policy="P", selectors=("greedy", "sample"), envs=envs, seed=seed,
+                     horizon=horizon)
+    out = run_task(task, cfg, StandIn(), None)
+
+    start = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), TASK_NAMES.index(task)), 0)
+    state = env.jit.reset(start, envs)
+    for _ in range(horizon):
+        state = env.jit.step(state, act(env.jit.render(state), env.jit.observation(state)))
+    assert len(recorded) == 2
+    for got in recorded:
+        np.testing.assert_allclose(np.asarray(got.data.qpos), np.asarray(state.data.qpos), atol=1e-4)
+        np.testing.assert_allclose(np.asarray(got.target_pos), np.asarray(state.target_pos), atol=1e-5)
+    want_instr = encode_instructions([env.instruction] * envs, 24)
+    np.testing.assert_array_equal(np.asarray(seen_instructions[0]), want_instr)
+    for name in ("greedy", "sample"):
+        assert out[name] == {"episodes": envs, "successes": 2, "success_rate": 2 / envs,
+                             "wilson_95": wilson(2, envs), "steps": horizon}
