@@ -37,7 +37,8 @@ from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from rmjax import config as config_lib
-from rmjax.checkpoint import check_shapes, checkpoint_manager, item_metadata_tree, tree_shapes
+from rmjax.checkpoint import (check_shapes, checkpoint_manager, item_metadata_tree, restore_first_of_pair,
+                              tree_shapes)
 from rmjax.errors import ConfigError, DataError, NonFiniteLoss, UserError, brief
 from rmjax.fileio import (append_json_line, atomic_write_bytes, atomic_write_text, read_config,
                           read_json_lines, read_json_object, require_folder, truncate_json_lines)
@@ -449,7 +450,7 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
         batches.set_state(loader_state)
     else:
         # From init_from: its model's weights, with a fresh optimizer, step count and data order.
-        pretrained = restore_newest(init_from, target)[1][0] if init_from else None
+        pretrained = restore_weights(init_from, target[0])[1] if init_from else None
         graphdef, state, shardings = build_state(task, cfg, mesh, pretrained)
     # Every process trains; only the first writes the logs (a shared run folder would get one copy
     # of each line per process). Lines after the checkpoint we resume from are logged again.
@@ -573,7 +574,7 @@ def checkpoint_steps(run_dir: str) -> list[int]:
 
 def check_checkpoint_fits(run_dir: str, model: dict, what: str, hint: str = "") -> None:
     """Refuse, naming the first parameter that differs, a run whose newest checkpoint with readable
-    metadata (no array is read; older ones where the newest cannot be read, as `restore_newest`
+    metadata (no array is read; older ones where the newest cannot be read, as `restore_weights`
     falls back) has other shapes or parameters than `model` (a pure dict of arrays or shape structs)."""
     steps = checkpoint_steps(run_dir)
     if not steps:
@@ -615,8 +616,11 @@ def read_run_config(run_dir: str, needs=("model",)) -> dict:
     return resolved
 
 
-def restore_newest(run_dir: str, abstract_state):
-    """(step, state) of `run_dir`'s newest readable checkpoint, placed like `abstract_state`; nothing is moved."""
+def restore_weights(run_dir: str, abstract_model):
+    """(step, model state) of `run_dir`'s newest readable checkpoint, placed like `abstract_model`
+    (the model half of `abstract_train_state`'s pair); nothing is moved. The optimizer half is left
+    unread: for a full fine-tune Adam's two moments are twice the fp32 weights (56 GB at 7B), which
+    a report or `--init` would read and hold for nothing."""
     folder = os.path.join(os.path.abspath(run_dir), "checkpoints")
     if not os.path.isdir(folder):
         raise ConfigError(f"{run_dir!r} has no checkpoints (train one with 'rmjax verifier train' or convert one "
@@ -625,8 +629,7 @@ def restore_newest(run_dir: str, abstract_state):
     try:
         for step in sorted(manager.all_steps(), reverse=True):
             try:
-                restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state)))
-                return step, restored["state"]
+                return step, restore_first_of_pair(manager, step, "state", abstract_model)
             except Exception as e:  # same policy as `Run.restore_latest`, without moving anything
                 print(f"rmjax: warning: checkpoint {step} in {run_dir} cannot be restored ({brief(e)}); "
                       f"trying the one before", file=sys.stderr)
@@ -643,6 +646,7 @@ def load_trained(task: Task, cfg: TrainConfig, run_dir: str, devices=None) -> tu
     # Restored into shape-only targets: the weights are never initialized first (at 7B that would
     # be a second model, and an optimizer, of random numbers).
     graphdef, target, _ = abstract_train_state(task, cfg, mesh)
-    step, state = restore_newest(run_dir, target)
-    model, _ = nnx.merge(graphdef, state)
+    step, weights = restore_weights(run_dir, target[0])
+    target[0] = weights  # the optimizer half stays shape-only: it is dropped below
+    model, _ = nnx.merge(graphdef, target)
     return model, step

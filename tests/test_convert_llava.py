@@ -215,6 +215,15 @@ def test_parity_sharded_and_byte_tokenizer(hf, tmp_path):
     assert os.path.exists(os.path.join(sharded, "model.safetensors.index.json"))
     assert len([f for f in os.listdir(sharded) if f.endswith(".safetensors")]) > 1
     _convert(sharded, tmp_path / "run", "--tokenizer", "byte", "--seed", "3")
+    # Loading for inference reads only the weights: with every chunk of the optimizer half's arrays
+    # (Adam's moments, twice the weights) garbage in the step's zarr layout, the model still loads
+    # and matches. The arrays' .zarray headers stay: they are the checkpoint's metadata.
+    state_dir = tmp_path / "run" / "checkpoints" / "0" / "state"
+    chunks = [c for p in state_dir.iterdir() if p.name.startswith("1.") for c in p.iterdir()
+              if not c.name.startswith(".")]
+    assert len(chunks) > 10
+    for c in chunks:
+        c.write_bytes(b"not a zarr chunk")
     model, cfg = _load(str(tmp_path / "run"))
     assert cfg.tokenizer == "byte" and cfg.lora is None
     _check_parity(reference, model, cfg)
