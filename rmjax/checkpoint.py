@@ -85,26 +85,23 @@ def _path_key(path) -> str:
 
 
 def restore_first_of_pair(manager: ocp.CheckpointManager, step: int, item: str, abstract: Any) -> Any:
-    """The first tree of item `item` at `step`, saved as a pair (`rmjax.train.fit`'s (model,
-    optimizer)), read into `abstract` (a tree of `jax.ShapeDtypeStruct`s with shardings); the
-    second tree is never read (orbax placeholders). A parameter `abstract` lacks, or one the
-    checkpoint lacks, raises (KeyError / ValueError)."""
+    """The first tree of item `item` at `step`, an nnx state of a pair saved under keys "0" and "1"
+    (`rmjax.train.fit`'s and the converter's (model, optimizer)), read into `abstract` (a tree of
+    `jax.ShapeDtypeStruct`s with shardings); the second tree is never read (orbax placeholders).
+    A parameter `abstract` lacks, or one the checkpoint lacks, raises (KeyError / ValueError)."""
     on_disk = item_metadata_tree(os.path.join(manager.directory, str(step), item))
-    first, second = (on_disk["0"], on_disk["1"]) if isinstance(on_disk, dict) else on_disk
     wanted = {_path_key(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(abstract)[0]}
     # The target in the checkpoint's own structure (nested dicts with "value" keys for an nnx
     # state): orbax matches placeholders only against the structure it wrote.
-    target = jax.tree_util.tree_map_with_path(lambda path, _: wanted[_path_key(path)], first)
+    target = jax.tree_util.tree_map_with_path(lambda path, _: wanted[_path_key(path)], on_disk["0"])
     if len(jax.tree_util.tree_leaves(target)) != len(wanted):
         raise ValueError(f"the checkpoint's first tree has {len(jax.tree_util.tree_leaves(target))} arrays, "
                          f"the model {len(wanted)}")
-    skip = jax.tree.map(lambda _: ocp.PLACEHOLDER, second)
+    skip = jax.tree.map(lambda _: ocp.PLACEHOLDER, on_disk["1"])
     placed = jax.tree.map(lambda x: ocp.ArrayRestoreArgs(sharding=x.sharding, dtype=x.dtype), target)
-    pair, args = ({"0": target, "1": skip}, {"0": placed, "1": skip}) if isinstance(on_disk, dict) else \
-        ([target, skip], [placed, skip])
-    restored = manager.restore(step, args=ocp.args.Composite(**{item: ocp.args.PyTreeRestore(pair, args)}))[item]
-    got = {_path_key(path): leaf for path, leaf in
-           jax.tree_util.tree_flatten_with_path(restored["0"] if isinstance(restored, dict) else restored[0])[0]}
+    args = ocp.args.PyTreeRestore({"0": target, "1": skip}, {"0": placed, "1": skip})
+    restored = manager.restore(step, args=ocp.args.Composite(**{item: args}))[item]["0"]
+    got = {_path_key(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(restored)[0]}
     return jax.tree_util.tree_map_with_path(lambda path, _: got[_path_key(path)], abstract)
 
 
