@@ -33,6 +33,9 @@ Beside the verifier rows, at K̂ and at the largest batch: the same scoring as t
 prefill, then the candidates over its cache: what ran before the joint pass, `two_pass`), and with
 a fused `--attention`, the shared-block attention alone in every packing of candidate rows
 (`attention_packing`); each held to the scoring it replaces, and timed after the rows themselves.
+After those, the scoring's measured floor at the same two batches (`gemm`): its Linear products
+(`bench_train.step_gemms(train=False)`) timed alone at their shapes, the least time the call can
+take on this device; on a GPU, a device trace of the scoring call (`profile`) attributes the rest.
 Latency is the median of `--repeats` calls after two warm-up calls (the first compiles), each
 ended with `jax.block_until_ready`; throughput = batch / latency. A row that runs out of device
 memory is recorded as such (larger batches of that part are then skipped) instead of ending the run.
@@ -68,7 +71,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from experiments import bench_train
 from experiments.bench_oom import is_oom, oom_message
+from experiments.bench_profile import device_profile
+from experiments.bench_profile import lines as profile_lines
 from rmjax import actions
 from rmjax.actions import BRIDGE_V2_STATS, ActionStats
 from rmjax.fileio import atomic_write_text
@@ -374,6 +380,24 @@ def two_pass_lines(result: dict, batch: int | None = None) -> list[str]:
     return lines
 
 
+def floor_lines(result: dict, batch: int | None = None) -> list[str]:
+    """One line per batch (or for `batch` alone): scoring against its Linear matmuls timed alone
+    (the measured floor), and the device trace of the call where there is one."""
+    joint = {r["batch"]: r for r in result["rows"] if r["part"] == "verifier" and "error" not in r}
+    out = []
+    for b, g in result.get("gemm", {}).items():
+        if batch is not None and int(b) != batch:
+            continue
+        line = (f"batch {b}: its Linear matmuls alone take {g['seconds'] * 1e3:.2f} ms "
+                f"({g['flops'] / g['seconds'] / 1e12:.3g} TFLOP/s), the least time scoring can take at these shapes here")
+        if int(b) in joint:
+            line += f"; scoring takes {joint[int(b)]['median_ms'] / (g['seconds'] * 1e3):.2f}x that"
+        out.append(line)
+        if b in result.get("profile", {}):
+            out += profile_lines(result["profile"][b], f"scoring, batch {b}")
+    return out
+
+
 def packing_rows(packing: dict):
     """Every timed layout of `time_packing`'s result: each pack's row and its `one_bias` row."""
     for res in packing.values():
@@ -465,6 +489,7 @@ def markdown(result: dict) -> str:
                      f"{a['argmax_agrees']}; {a['criterion']}: " + ("PASS" if a["passed"] else "**FAIL**"))
     lines += packing_lines(result.get("attention_packing", {}))
     lines += two_pass_lines(result)
+    lines += floor_lines(result)
     for c in result["check"]["runs"]:
         if "error" in c:
             lines.append(f"scoring check {c['dtype']}: not run ({c['error']}) **FAIL**")
@@ -660,6 +685,22 @@ def main(argv=None) -> int:
         result["check"]["two_pass_passed"] = all(t.get("passed", True) for t in two_pass.values())
         result["check"]["passed"] = result["check"]["passed"] and result["check"]["two_pass_passed"]
         save()
+
+        # The measured floor (the rate this card reaches on scoring's own matmul shapes), and where
+        # the rest of the call's time goes. Three chained repeats: a 7B call's products are large.
+        v = result["verifier"]
+        model = abstract_verifier(v_cfg)
+        floors, traces = result["gemm"], result["profile"] = {}, {}
+        for b in sorted({args.num_candidates, max(batches)}):
+            shapes = bench_train.step_gemms(v_cfg, model, 1, b, v["prefix_tokens"], 7 + v["suffix_text_tokens"],
+                                            "grouped", train=False)
+            floors[str(b)] = bench_train.time_gemms(shapes, DTYPES[dtype], repeats=3)
+            if device.platform == "gpu":
+                tokens = jax.device_put(rng.integers(vocab - 256, vocab, (1, b, 7)).astype(np.int32))
+                traces[str(b)] = device_profile(lambda: _score_shared(v_graphdef, v_state, v_image_dev, prompt_dev,
+                                                                      tokens))
+            print(f"verifier batch {b}: Linear matmuls alone {floors[str(b)]['seconds'] * 1e3:.2f} ms", file=sys.stderr)
+            save()
 
     if "robomonkey" in parts:
         step = make_robomonkey_step(sampler.graphdef, v_graphdef, vocab, args.num_samples, args.num_candidates)

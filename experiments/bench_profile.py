@@ -114,13 +114,13 @@ def _traced(run_one: Callable[[], object], calls: int) -> dict:
         return summarize(device_events(files[0]), calls, wall)
 
 
-def lines(profile: dict) -> list[str]:
-    """The profile as note lines for bench.md."""
+def lines(profile: dict, what: str = "the step") -> list[str]:
+    """The profile of one call of `what` as note lines for bench.md."""
     if "error" in profile:
         return [f"device profile: {profile['error']}"]
     cats = ", ".join(f"{k} {v * 1e3:.2f} ms" for k, v in profile["by_category_s"].items())
     tops = "; ".join(f"{t['kernel'][:60]} ({t['category']}) {t['s'] * 1e3:.2f} ms x{t['count']:g}"
                      for t in profile["top"][:5])
-    return [f"device profile of the step (per call, {profile['kernels']:.0f} kernels): span "
+    return [f"device profile of {what} (per call, {profile['kernels']:.0f} kernels): span "
             f"{profile['span_s'] * 1e3:.2f} ms, kernels busy {profile['busy_s'] * 1e3:.2f} ms, idle "
             f"{profile['idle_s'] * 1e3:.2f} ms; by kind: {cats}; largest: {tops}"]

@@ -97,10 +97,10 @@ PATHS = ("score", "train", "train_lora", "sim", "scaling", "prefs", "latency")
 RESERVE_S = 45.0  # seconds of --budget kept for each job still to come (a peer, the next path)
 # Jobs that cannot finish in RESERVE_S at paper scale, so are not started with less than this left:
 # what each took on the first H100 run (2026-12-22: train 242 s, train_lora 250 s without the
-# attribution, its peer 56 s, sim 104 s, prefs 66 s), with a margin; the llava-7b scoring and
-# latency jobs (each builds llava-7b, scoring also in fp32 for its check, and compiles several of its
-# programs) and the scoring peer are estimates still.
-MIN_JOB_S = {"score": 240.0, "latency": 240.0, "peer_forward": 120.0, "train": 260.0, "train_lora": 270.0,
+# attribution, its peer 56 s, sim 104 s, prefs 66 s; 2026-12-24: llava-7b scoring 226 s with 5
+# repeats, 125 s of it the fp32 build, check and cast, before its matmul floor was added), with a
+# margin; the latency job (it builds llava-7b too) and the scoring peer are estimates still.
+MIN_JOB_S = {"score": 270.0, "latency": 240.0, "peer_forward": 120.0, "train": 260.0, "train_lora": 270.0,
              "peer_train_llava-7b_r512": 80.0, "sim": 120.0, "prefs": 80.0}
 
 # Vendor figures (dense, no sparsity). fp32 = non-tensor-core FMA throughput.
@@ -715,7 +715,7 @@ def _row(path, metric, measured, measured_s, floor, unit_fmt, target, peer=None,
 
 
 def rows_score(jobs_out, peak) -> list[dict]:
-    from experiments.bench_latency import packing_lines, two_pass_lines
+    from experiments.bench_latency import floor_lines, packing_lines, two_pass_lines
     from rmjax.models.verifier import verifier_preset
 
     res = jobs_out["score"].get("result")
@@ -724,7 +724,8 @@ def rows_score(jobs_out, peak) -> list[dict]:
     v = res["verifier"]
     cfg = verifier_preset(v["preset"], lora=None, dtype=v["dtype"], param_dtype=v["dtype"])
     prefix, suffix = v["prefix_tokens"], 7 + v["suffix_text_tokens"]
-    peer = {r["candidates"]: r for r in (jobs_out["peer_forward"].get("result") or {}).get("rows", [])}
+    peer_job = jobs_out["peer_forward"]
+    peer = {r["candidates"]: r for r in (peer_job.get("result") or {}).get("rows", [])}
     by = {r["batch"]: r for r in res["rows"] if r["part"] == "verifier"}
     out = []
     for b, metric, target in ((16, "verifier scoring, 16 candidates: latency", TARGETS["score16"]),
@@ -738,12 +739,15 @@ def rows_score(jobs_out, peak) -> list[dict]:
         attn = "" if v.get("attention", "einsum") == "einsum" else f", {v['attention']} attention"
         note = (f"{_si(w['flops'], 'FLOP')}, {_si(w['bytes'], 'B')} counted; check "
                 f"{'passed' if res.get('check', {}).get('passed') else 'FAILED'}")
+        if jobs_out["score"].get("note"):  # how a job came to be run apart from the suite, where one was
+            note += f"; {jobs_out['score']['note']}"
         if str(b) in res.get("attention_packing", {}):
             note += "; " + packing_lines({str(b): res["attention_packing"][str(b)]})[0]
-        note += "".join("; " + line for line in two_pass_lines(res, b))
+        note += "".join("; " + line for line in two_pass_lines(res, b) + floor_lines(res, b))
         out.append(_row("score", f"{metric} ({v['preset']}, {v['dtype']}{attn}, prefix {prefix} + suffix {suffix} tokens)",
                         (fmt(ms) if ms else (r or {}).get("error", "missing")), ms, fl, fmt, target,
-                        peer=(fmt(ps) if ps else (pr or {}).get("error", "missing")), peer_s=ps, note=note))
+                        peer=(fmt(ps) if ps else (pr or {}).get("error") or ("missing" if "result" in peer_job else "not run")),
+                        peer_s=ps, note=note))
     return out
 
 

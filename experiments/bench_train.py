@@ -165,8 +165,10 @@ def time_parts(parts: dict, state, args, steps: int) -> dict:
     return out
 
 
-def step_gemms(cfg, model, groups: int, k: int, prefix: int, suffix: int, mode: str, separate: bool = False) -> dict:
-    """Every matrix product one training step runs, as {(M, K, N): count}: `model`'s Linear kernels
+def step_gemms(cfg, model, groups: int, k: int, prefix: int, suffix: int, mode: str, separate: bool = False,
+               train: bool = True) -> dict:
+    """Every matrix product one training step runs (with `train=False`, one scoring forward: the
+    same products without gradients or remat), as {(M, K, N): count}: `model`'s Linear kernels
     and LoRA adapters, each at the rows that pass through it, in the forward pass, the input
     gradient (dX, [M, N] x [N, K]) and the weight gradient (dW, [K, M] x [M, N]) where the weight
     trains; remat adds a second forward of the rematerialized towers. Under LoRA the frozen ViT
@@ -189,6 +191,8 @@ def step_gemms(cfg, model, groups: int, k: int, prefix: int, suffix: int, mode: 
     out: dict = {}
 
     def add(m, kk, n, trains, needs_dx, recompute):
+        if not train:
+            trains = needs_dx = recompute = 0
         shape = lambda *x: tuple(int(v) for v in x)  # noqa: E731
         for key, times in ((shape(m, kk, n), 1 + recompute), (shape(m, n, kk), needs_dx), (shape(kk, m, n), trains)):
             if times:
@@ -209,7 +213,9 @@ def step_gemms(cfg, model, groups: int, k: int, prefix: int, suffix: int, mode: 
         if tower == "decoder" and isinstance(node, (LoRALinear, nnx.Linear)):  # a LoRA base: path (..., name, base)
             row_sets = decoder_rows(path)
         elif tower in ("vit", "projector"):
-            row_sets = [images * (n_img if tower == "vit" else cfg.vit.num_tokens)]
+            # The patch embedding reads the patches alone (the CLS token is added after it).
+            per_image = n_img - (path[:2] == ("vit", "patch_embed")) if tower == "vit" else cfg.vit.num_tokens
+            row_sets = [images * per_image]
         else:
             continue
         frozen_tower = lora and tower != "decoder"

@@ -8,7 +8,7 @@ import pytest
 from experiments import bench_train
 from experiments.bench_suite import verifier_work
 from rmjax.models.lora import LoRAConfig
-from rmjax.models.verifier import build_verifier, count_params, verifier_preset
+from rmjax.models.verifier import build_verifier, count_params, prompt_builder, verifier_preset
 
 G, K, T, S = 2, 4, 30, 10  # groups, candidates, prefix tokens, suffix tokens
 
@@ -53,6 +53,37 @@ def test_remat_adds_one_forward_and_lora_freezes_the_towers():
     assert (64, n_img, 128) not in lora and (64, s, 64) not in lora and (64, ps, 64) not in lora
     assert lora[(ps, 64, 8)] >= cfg.decoder.num_layers  # adapters A: forward (and dX of B's input)
     assert (64, ps, 8) in lora and (8, ps, 64) in lora  # adapter weight gradients
+
+
+def test_scoring_gemms_are_the_products_the_scoring_program_runs():
+    """`step_gemms(train=False)`, the shapes the score path's matmul floor times, against the
+    dot_generals with a weight matrix in the lowered program of prefix-shared scoring itself: the
+    same (M, K, N) products, as many of each (only the reward head's [K, D] x [D, 1] is left out)."""
+    import collections
+    import re
+
+    import numpy as np
+    from flax import nnx
+
+    from experiments import bench_latency
+
+    cfg = verifier_preset("tiny")
+    model = build_verifier(cfg, 0)
+    graphdef, state = nnx.split(model)
+    prompt = bench_latency.shorten_prompt(prompt_builder(cfg.tokenizer, cfg.vocab_size)([bench_latency.INSTRUCTION]),
+                                          20, 6)
+    images = np.zeros((1, cfg.vit.image_size, cfg.vit.image_size, 3), np.uint8)
+    tokens = np.full((1, K, 7), cfg.vocab_size - 1, np.int32)
+    text = bench_latency._score_shared.lower(graphdef, state, images, prompt, tokens).as_text()
+    ran = collections.Counter()
+    for lhs, rhs in re.findall(r"stablehlo\.dot_general .*?: \(tensor<([0-9x]+)x\w+>, tensor<([0-9x]+)x\w+>\)", text):
+        a, b = [int(v) for v in lhs.split("x")], [int(v) for v in rhs.split("x")]
+        if len(b) == 2:  # a Linear's kernel; attention's products have batch dimensions on both sides
+            ran[(int(np.prod(a[:-1])), a[-1], b[1])] += 1
+    assert ran.pop((K, cfg.decoder.width, 1)) == 1  # the reward head
+    prefix, suffix = bench_train.row_tokens(cfg, prompt)
+    assert bench_train.step_gemms(cfg, model, 1, K, prefix, suffix, "grouped", train=False) == dict(ran)
+    jax.clear_caches()
 
 
 @pytest.mark.parametrize("train", [False, True])
