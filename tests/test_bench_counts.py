@@ -516,7 +516,8 @@ def test_a_job_that_cannot_finish_is_skipped_with_its_path_and_the_budget_counts
     assert bench_suite.main(["--out", str(out), "--only", "train,score", "--budget", "540", "--since", since]) == 0
     assert limits == {"train": 360, "peer_train_1b_r0": 540 - 30 - 350 - 15 - 2 * 45}
     jobs = json.loads((out / "bench.json").read_text())["paths"]["score"]["jobs"]
-    assert jobs["score"]["skipped"] and "70 s for it, it needs 240 s" in jobs["score"]["error"]
+    need = f"70 s for it, it needs {bench_suite.MIN_JOB_S['score']:.0f} s"
+    assert jobs["score"]["skipped"] and need in jobs["score"]["error"]
     assert jobs["peer_forward"]["skipped"] and "score has no result" in jobs["peer_forward"]["error"]
 
 
