@@ -363,9 +363,14 @@ def time_packing(v_cfg, prefix: int, suffix: int, candidates, impl: str, repeats
     return out
 
 
+def _scoring_rows(result: dict) -> dict:
+    """{batch: row} of the verifier rows that were measured (the joint pass)."""
+    return {r["batch"]: r for r in result["rows"] if r["part"] == "verifier" and "error" not in r}
+
+
 def two_pass_lines(result: dict, batch: int | None = None) -> list[str]:
     """One line per batch (or for `batch` alone) comparing the two-pass forward with the joint one."""
-    joint = {r["batch"]: r for r in result["rows"] if r["part"] == "verifier" and "error" not in r}
+    joint = _scoring_rows(result)
     lines = []
     for b, t in result.get("two_pass", {}).items():
         if batch is not None and int(b) != batch:
@@ -383,7 +388,7 @@ def two_pass_lines(result: dict, batch: int | None = None) -> list[str]:
 def floor_lines(result: dict, batch: int | None = None) -> list[str]:
     """One line per batch (or for `batch` alone): scoring against its Linear matmuls timed alone
     (the measured floor), and the device trace of the call where there is one."""
-    joint = {r["batch"]: r for r in result["rows"] if r["part"] == "verifier" and "error" not in r}
+    joint = _scoring_rows(result)
     out = []
     for b, g in result.get("gemm", {}).items():
         if batch is not None and int(b) != batch:
@@ -569,7 +574,8 @@ def main(argv=None) -> int:
     v_image_dev = jax.device_put(v_image)
     checks, v_state = [], None
     t0 = time.perf_counter()
-    v_graphdef, _ = nnx.split(abstract_verifier(v_cfg))
+    v_abstract = abstract_verifier(v_cfg)  # shapes only: the graphdef, the parameter count, the floor's products
+    v_graphdef, _ = nnx.split(v_abstract)
     if dtype != "float32" and args.fp32_check:
         try:
             g32, s32 = init_verifier(dataclasses.replace(v_cfg, dtype="float32", param_dtype="float32",
@@ -602,7 +608,7 @@ def main(argv=None) -> int:
                "load_avg_start": os.getloadavg(),
                "jax": jax.__version__}
     result = {"args": vars(args), "machine": machine,
-              "verifier": {"preset": args.verifier_preset, "params": count_params(abstract_verifier(v_cfg)),
+              "verifier": {"preset": args.verifier_preset, "params": count_params(v_abstract),
                            "dtype": dtype, "attention": attention, "tokenizer": v_cfg.tokenizer,
                            "image_size": v_cfg.vit.image_size,
                            "prefix_tokens": int(prompt.prefix_mask.sum()) + v_cfg.vit.num_patches
@@ -656,9 +662,15 @@ def main(argv=None) -> int:
         sweep("policy", batches, lambda b: measure(
             lambda: jax.block_until_ready(sampler.sample(key, obs, instr, b, 1.0)), args.repeats), rows, save)
 
+    # K̂ and the largest batch: where the two-pass forward, the matmul floor and the packings are timed.
+    side_batches = sorted({args.num_candidates, max(batches)})
+
+    def candidate_tokens(b):  # `[1, b, 7]` random action tokens on the device
+        return jax.device_put(rng.integers(vocab - 256, vocab, (1, b, 7)).astype(np.int32))
+
     if "verifier" in parts:
         def verifier_row(b):
-            tokens = jax.device_put(rng.integers(vocab - 256, vocab, (1, b, 7)).astype(np.int32))
+            tokens = candidate_tokens(b)
             return measure(lambda: jax.block_until_ready(
                 _score_shared(v_graphdef, v_state, v_image_dev, prompt_dev, tokens)), args.repeats)
 
@@ -667,8 +679,8 @@ def main(argv=None) -> int:
         # The two-pass forward (prefill, then the rows over its cache: two products per Linear),
         # what scoring ran before the joint pass, timed beside it so the change is a measured one.
         two_pass = result["two_pass"] = {}
-        for b in sorted({args.num_candidates, max(batches)}):
-            tokens = jax.device_put(rng.integers(vocab - 256, vocab, (1, b, 7)).astype(np.int32))
+        for b in side_batches:
+            tokens = candidate_tokens(b)
             call = (v_graphdef, v_state, v_image_dev, prompt_dev, tokens)
             try:
                 r = measure(lambda: jax.block_until_ready(_score_cached(*call)), args.repeats)
@@ -689,14 +701,13 @@ def main(argv=None) -> int:
         # The measured floor (the rate this card reaches on scoring's own matmul shapes), and where
         # the rest of the call's time goes. Three chained repeats: a 7B call's products are large.
         v = result["verifier"]
-        model = abstract_verifier(v_cfg)
         floors, traces = result["gemm"], result["profile"] = {}, {}
-        for b in sorted({args.num_candidates, max(batches)}):
-            shapes = bench_train.step_gemms(v_cfg, model, 1, b, v["prefix_tokens"], 7 + v["suffix_text_tokens"],
+        for b in side_batches:
+            shapes = bench_train.step_gemms(v_cfg, v_abstract, 1, b, v["prefix_tokens"], 7 + v["suffix_text_tokens"],
                                             "grouped", train=False)
             floors[str(b)] = bench_train.time_gemms(shapes, DTYPES[dtype], repeats=3)
             if device.platform == "gpu":
-                tokens = jax.device_put(rng.integers(vocab - 256, vocab, (1, b, 7)).astype(np.int32))
+                tokens = candidate_tokens(b)
                 traces[str(b)] = device_profile(lambda: _score_shared(v_graphdef, v_state, v_image_dev, prompt_dev,
                                                                       tokens))
             print(f"verifier batch {b}: Linear matmuls alone {floors[str(b)]['seconds'] * 1e3:.2f} ms", file=sys.stderr)
@@ -719,8 +730,7 @@ def main(argv=None) -> int:
         # other, so the next change to `pack_size` is a measured one.
         v = result["verifier"]
         result["attention_packing"] = time_packing(v_cfg, v["prefix_tokens"], 7 + v["suffix_text_tokens"],
-                                                   sorted({args.num_candidates, max(batches)}), attention,
-                                                   args.repeats)
+                                                   side_batches, attention, args.repeats)
         result["check"]["packing_passed"] = all(row.get("passed", True) for row in packing_rows(result["attention_packing"]))
         result["check"]["passed"] = result["check"]["passed"] and result["check"]["packing_passed"]
 
