@@ -4,7 +4,7 @@ each beside the floor its FLOPs and bytes allow and a peer timed in the same run
     python experiments/bench_suite.py [--quick] [--only score,train,train_lora,sim,scaling,prefs,latency] [--out DIR]
         [--timeout SECONDS] [--budget SECONDS] [--byte-prompt] [--no-fp32-check] [--peak h100|h200] [--rebuild]
         [--attention einsum|xla|cudnn] [--remat auto|on|off] [--groups G] [--no-attribution] [--previous-layouts]
-        [--xla-variant JSON ...]
+        [--xla-variant JSON ...] [--train-pack P ...]
 
 Smoke run on a CPU (tiny presets, small sizes; a few minutes):
 
@@ -79,6 +79,7 @@ import argparse
 import calendar
 import contextlib
 import dataclasses
+import functools
 import io
 import json
 import math
@@ -328,7 +329,7 @@ def worker_train(args, sz, emit) -> dict:
                     row.update(_train_row(cfg, mode, batch, sz, attribute=attribute, profile=mode == "grouped" and gpu,
                                           gemm_dtype=jnp.bfloat16 if gpu else jnp.float32, prefix=prefix, suffix=suffix,
                                           hlo_path=hlo, previous=args.previous_layouts,
-                                          variants=[json.loads(v) for v in args.xla_variant]))
+                                          variants=[json.loads(v) for v in args.xla_variant], packs=args.train_pack))
                 except Exception as e:  # noqa: BLE001 -- one OOM row must not end the others
                     if not is_oom(e):
                         raise
@@ -354,12 +355,14 @@ def worker_train(args, sz, emit) -> dict:
 
 def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gemm_dtype, prefix: int,
                suffix: int, hlo_path: str | None = None, previous: bool = False,
-               variants: list[dict] = ()) -> dict:
+               variants: list[dict] = (), packs: list[int] = ()) -> dict:
     """One train row's measurements: the step's time (and, with `attribute`, its parts and its
     Linear matmuls timed alone; with `profile`, a device trace of 3 more steps, the step's optimized
     HLO kept gzipped at `hlo_path`; with `previous`, the grouped einsum step as compiled before
-    session 31, and for each of `variants` (XLA options) the grouped step compiled with them, each
-    timed after it); for a fused attention, the loss against einsum's on the same weights."""
+    session 31, for each of `variants` (XLA options) the grouped step compiled with them, and for a
+    fused attention, for each of `packs`, the grouped step with that many rows a query sequence
+    (`bench_train.training_pack`), each timed after it); for a fused attention, the loss against
+    einsum's on the same weights."""
     from experiments import bench_train
     from experiments.bench_profile import device_profile
 
@@ -384,43 +387,73 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
     traced = {}
     after = (lambda one, compiled: traced.update(device_profile(one, hlo_text=compiled.as_text(), hlo_path=hlo_path))
              ) if profile else None
-    dt, flops, loss, compile_s = bench_train.time_step(step, state, batch, sz["steps"], after=after)
+    losses = []
+    dt, flops, loss, compile_s = bench_train.time_step(step, state, batch, sz["steps"], after=after, losses=losses)
     if traced:
         out["profile"] = traced
     comps = g * k * (k - 1) // 2 if mode == "grouped" else g * k // 2
     out.update(step_s=dt, comparisons=comps, comparisons_per_s=comps / dt, xla_flops=flops, loss=loss,
-               compile_s=compile_s)
+               losses=losses, compile_s=compile_s)
     del step, state
     if mode == "grouped":
         # Other programs of the same step, each from the same initial weights, timed after it: its
-        # loss after the same steps must agree to bf16 rounding.
+        # losses at those weights and after one update must agree to bf16 rounding.
         if previous and cfg.attention == "einsum":
             out["previous"] = {"what": "the einsum attention's backward without its barrier (before session 31)",
-                               **_step_variant(cfg, mode, batch, sz, loss,
+                               **_step_variant(cfg, mode, batch, sz, losses,
                                                context=bench_train.einsum_backward_without_barrier)}
         if variants:
-            out["variants"] = [{"options": o, **_step_variant(cfg, mode, batch, sz, loss, options=o)} for o in variants]
+            out["variants"] = [{"options": o, **_step_variant(cfg, mode, batch, sz, losses, options=o)}
+                               for o in variants]
+        if packs and cfg.attention != "einsum":  # only the fused attention packs rows
+            from rmjax.models.decoder import TRAIN_PACK
+
+            out["packs"] = [{"pack": n, "default": TRAIN_PACK, **_step_variant(cfg, mode, batch, sz, losses,
+                                                        context=functools.partial(bench_train.training_pack, n))}
+                            for n in packs]
     return out
 
 
-def _step_variant(cfg, mode: str, batch, sz, loss: float, *, options: dict | None = None,
+LOSS_TOLERANCE = 1e-2  # a step variant's losses against the row's, relative: bf16 rounding moves ~1e-3
+
+
+def _step_variant(cfg, mode: str, batch, sz, losses: list[float], *, options: dict | None = None,
                   context=contextlib.nullcontext) -> dict:
     """The step built and traced inside `context`, compiled with XLA `options`, timed as the row's
-    step is: {"step_s", "loss", "loss_rel"} (its last loss against the row's `loss`), or {"error"}
-    if it cannot compile or run: a variant is a side figure and must not cost the row."""
+    step is, from the same initial weights, against the row's `losses` (`time_step`'s): {"step_s",
+    "losses", "first_rel" (the loss at the initial weights), "update_rel" (after one update), "loss_rel"
+    (after the last step), "passed"}, or {"error"} if it cannot compile or run: a variant is a side
+    figure and must not cost the row. Only the first two decide: Adam's first updates are about
+    lr * sign(g) per weight, so gradients that differ by rounding where they are near zero move
+    those weights a whole step apart, and on one batch at the step's rate the losses then drift
+    apart by more than rounding however right both programs are."""
     import jax
 
     from experiments import bench_train
 
+    got = []
     try:
         with context():
             step, state, _ = bench_train.make_step(cfg, mode, compiler_options=options)
-            dt, _, got, _ = bench_train.time_step(step, state, batch, sz["steps"])
+            dt, _, _, _ = bench_train.time_step(step, state, batch, sz["steps"], losses=got)
     except Exception as e:  # noqa: BLE001
         return {"error": oom_message(e) if is_oom(e) else f"{type(e).__name__}: {str(e)[:300]}"}
     finally:
         jax.clear_caches()  # its compiled program and buffers go before the next one is built
-    return {"step_s": dt, "loss": got, "loss_rel": abs(got - loss) / abs(loss)}
+    rel = [abs(a - b) / abs(b) for a, b in zip(got, losses)]
+    return {"step_s": dt, "losses": got, "loss": got[-1], "first_rel": rel[0], "update_rel": rel[1],
+            "loss_rel": rel[-1], "passed": rel[0] <= LOSS_TOLERANCE and rel[1] <= LOSS_TOLERANCE}
+
+
+def variant_verdict(v: dict) -> str:
+    """The check of a `_step_variant` result, as the table notes it (those before session 32 kept
+    only the loss after the last step, which was their check)."""
+    if "first_rel" not in v:
+        return f"loss rel. diff {v['loss_rel']:.1e} " + (
+            "(within 1e-2)" if v["loss_rel"] <= LOSS_TOLERANCE else "**FAILED** (over 1e-2)")
+    return (f"loss rel. diff at the initial weights {v['first_rel']:.1e}, after one update {v['update_rel']:.1e} "
+            + ("(both within 1e-2)" if v["passed"] else "**FAILED** (over 1e-2)")
+            + f", after {len(v['losses']) - 1} updates {v['loss_rel']:.1e}")
 
 
 def worker_sim(args, sz, emit) -> dict:
@@ -620,7 +653,7 @@ def jobs(path: str, args, sz: dict, raw: str) -> list[tuple[str, list[str]]]:
     me = [py, os.path.abspath(__file__), "--out", args.out, "--task", args.task] + (["--quick"] if args.quick else []) \
         + (["--byte-prompt"] if args.byte_prompt else []) + (["--no-attribution"] if args.no_attribution else []) \
         + (["--groups", str(args.groups)] if args.groups else []) + ["--attention", args.attention, "--remat", args.remat] \
-        + beside
+        + beside + [x for n in args.train_pack for x in ("--train-pack", str(n))]
     if path == "score":
         return [("score", [py, os.path.join(HERE, "bench_latency.py"), "--verifier-preset", sz["verifier"],
                            "--policy-preset", sz["policy"], "--parts", "verifier", "--batches", sz["score_batches"],
@@ -863,11 +896,12 @@ def rows_train(jobs_out, peak) -> list[dict]:
 
             note += "; " + " ".join(profile_lines(r["profile"]))
         others = ([(r["previous"]["what"], r["previous"])] if r.get("previous") else []) \
-            + [(f"compiled with {json.dumps(v['options'])}", v) for v in r.get("variants", [])]
+            + [(f"compiled with {json.dumps(v['options'])}", v) for v in r.get("variants", [])] \
+            + [(f"{v['pack']} rows a query sequence under the gradient (against {v['default']})", v)
+               for v in r.get("packs", [])]
         for what, v in others if step else ():
             note += (f"; {what}: " + (f"**FAILED**: {v['error'][:200]}" if "error" in v else
-                                      f"{_seconds(v['step_s'])} against {_seconds(step)}, loss rel. diff {v['loss_rel']:.1e} "
-                                      + ("(within 1e-2)" if v["loss_rel"] <= 1e-2 else "**FAILED** (over 1e-2)")))
+                                      f"{_seconds(v['step_s'])} against {_seconds(step)}, {variant_verdict(v)}"))
         if r.get("no_remat_error"):
             note += f"; without remat: {r['no_remat_error'][:120]}, so remat"
         if r.get("attention_check"):
@@ -1078,6 +1112,10 @@ def main(argv=None) -> int:
                    help="also time the hot paths compiled with these XLA options, a JSON object "
                         "('{\"xla_gpu_dot_merger_threshold_mb\": 0}'): on the train paths the grouped step, its loss "
                         "held to the step's; on the score path the joint pass (bench_latency's flag); repeat for more")
+    p.add_argument("--train-pack", action="append", default=[], metavar="P", type=int,
+                   help="train paths with a fused --attention (xla, cudnn): also time the grouped step with P "
+                        "candidate rows packed a query sequence in the attention under the gradient (the default "
+                        "is rmjax.models.decoder.TRAIN_PACK), its losses held to the step's; repeat for more")
     p.add_argument("--no-fp32-check", dest="fp32_check", action="store_false",
                    help="skip bench_latency's strict fp32 scoring check (saves a 7B fp32 build and compile)")
     p.add_argument("--peak", choices=sorted(PEAKS), default=None,
@@ -1090,6 +1128,9 @@ def main(argv=None) -> int:
                         "(and the --only paths' jobs a cut-off call left only in OUT/raw)")
     p.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.train_pack and (args.attention == "einsum" or min(args.train_pack) < 1):
+        p.error(f"--train-pack {args.train_pack}: packs are whole numbers >= 1, and only a fused attention packs "
+                f"rows (add --attention cudnn, or xla)")
     started = time.perf_counter() - (max(0.0, time.time() - args.since) if args.since else 0.0)
     args.out = os.path.abspath(args.out)
     if args.worker:

@@ -123,12 +123,29 @@ def einsum_backward_without_barrier():
         decoder._einsum_attention = saved
 
 
-def time_step(step, state, args, steps: int, after: Callable | None = None):
+@contextlib.contextmanager
+def training_pack(pack: int):
+    """While open, a fused attention under a gradient packs `pack` candidate rows a query sequence
+    (`decoder.TRAIN_PACK`; the same function at every pack). A step traced inside is that
+    program, timed beside the one at the default pack in the same call."""
+    from rmjax.models import decoder
+
+    saved = decoder.TRAIN_PACK
+    decoder.TRAIN_PACK = pack
+    try:
+        yield
+    finally:
+        decoder.TRAIN_PACK = saved
+
+
+def time_step(step, state, args, steps: int, after: Callable | None = None, losses: list | None = None):
     """(seconds per step, XLA's FLOPs of the step, last loss, seconds to trace and compile it):
-    compiled once, a warm-up, then the mean of `steps`. `after`, if given, is then called with a
-    function that runs one more step and returns its loss (the step donates its state, so only
-    this function can go on stepping it: a profile of the same compiled step, say) and with the
-    compiled step (whose optimized HLO names the profile's kernels)."""
+    compiled once, a warm-up, then the mean of `steps`; `losses`, if given, gets every step's loss
+    (the warm-up's first: the loss at the initial weights, then after one update, ...). `after`,
+    if given, is then called with a function that runs one more step and returns its loss (the
+    step donates its state, so only this function can go on stepping it: a profile of the same
+    compiled step, say) and with the compiled step (whose optimized HLO names the profile's
+    kernels)."""
     t0 = time.perf_counter()
     compiled = step.lower(state, *args).compile()  # called directly below: one compile, not two
     compile_s = time.perf_counter() - t0
@@ -137,11 +154,15 @@ def time_step(step, state, args, steps: int, after: Callable | None = None):
     flops = float(cost.get("flops", 0.0)) if cost else 0.0
     state, loss = compiled(state, *args)  # warm-up
     jax.block_until_ready(loss)
+    seen = [loss]
     t0 = time.perf_counter()
     for _ in range(steps):
         state, loss = compiled(state, *args)
+        seen.append(loss)  # kept on the device: read after the timing, no sync inside it
     jax.block_until_ready(loss)
     dt = (time.perf_counter() - t0) / steps
+    if losses is not None:
+        losses.extend(float(x) for x in seen)
     if after is not None:
         box = [state]
 

@@ -337,6 +337,52 @@ def test_xla_variants_are_checked_before_anything_runs(tmp_path, capsys):
     assert xla_options('{"xla_b": 1, "xla_a": true}') == '{"xla_a": true, "xla_b": 1}'
 
 
+def test_train_packs_are_checked_before_anything_runs(tmp_path, capsys):
+    """`--train-pack` packs a fused attention's rows: with the einsum attention, or below 1, it is
+    exit 2 naming what to add, before a job starts; a good one reaches the train worker's command line."""
+    import argparse
+
+    from experiments import bench_suite
+
+    for bad in (["--train-pack", "4"], ["--attention", "cudnn", "--train-pack", "0"]):
+        with pytest.raises(SystemExit) as e:
+            bench_suite.main(["--out", str(tmp_path / "o"), "--only", "train", *bad])
+        assert e.value.code == 2 and "--attention cudnn" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+    args = argparse.Namespace(
+        byte_prompt=False, previous_layouts=False, xla_variant=[], train_pack=[4, 8], out="o", task="t", quick=True,
+        no_attribution=True, groups=None, attention="cudnn", remat="auto", fp32_check=True)
+    command = dict(bench_suite.jobs("train", args, bench_suite.sizes(quick=True), "raw"))["train"]
+    assert " --train-pack 4 --train-pack 8" in " ".join(command)
+
+
+def test_a_packed_training_step_is_timed_beside_and_held_to_the_unpacked_one(monkeypatch):
+    """`--train-pack P`: the grouped step with the fused attention packing P candidate rows a query
+    sequence under the gradient (`bench_train.training_pack`) runs the attention at that pack,
+    forward and backward, from the same weights as the row's step (pack 1), and its losses at
+    those weights and after one update equal the row's (fp32 here, so to rounding); the table
+    notes both, and the pack goes back to 1 after."""
+    from experiments import bench_suite, bench_train
+    from rmjax.models import decoder
+    from rmjax.models.verifier import verifier_preset
+
+    cfg = verifier_preset("tiny", attention="xla")
+    sz = {**bench_suite.sizes(quick=True), "steps": 1}
+    batch = bench_train.inputs(cfg, sz["groups"], sz["k"])
+    packs, real = [], decoder._shared_packed
+    monkeypatch.setattr(decoder, "_shared_packed", lambda *a: packs.append(a[-1] if len(a) == 8 else 1) or real(*a))
+    out = bench_suite._train_row(cfg, "grouped", batch, sz, attribute=False, profile=False, gemm_dtype=None,
+                                 prefix=0, suffix=0, packs=[4])
+    assert decoder.TRAIN_PACK == 1 and set(packs) == {1, 4}  # the row's step at 1, the variant's at 4
+    (packed,) = out["packs"]
+    assert packed["pack"] == 4 and packed["default"] == 1 and packed["passed"]
+    assert packed["first_rel"] <= 1e-5 and packed["update_rel"] <= 1e-4, packed
+    note = bench_suite.variant_verdict(packed)
+    assert "at the initial weights" in note and "(both within 1e-2)" in note and "after 1 updates" in note
+    # A result stored before session 32 kept only the last loss, its check then.
+    assert bench_suite.variant_verdict({"loss_rel": 0.079}) == "loss rel. diff 7.9e-02 **FAILED** (over 1e-2)"
+
+
 def test_compile_only_allocates_nothing_and_sizes_the_arguments(tmp_path):
     """`bench_train --compile-only`: the abstract step's argument bytes are the state's and the
     batch's, summed here from their shapes (an allocated state would give the same); the
@@ -398,7 +444,7 @@ def test_train_rows_retry_with_remat_after_running_out_of_memory(monkeypatch):
     monkeypatch.setattr(bench_train, "time_attention", lambda *a, **kw: {"einsum": {"seconds": 0.0, "calls": {}}})
     args = argparse.Namespace(worker="train", remat="auto", attention="einsum", byte_prompt=False, no_attribution=True,
                               out="unused", previous_layouts=False,
-                              xla_variant=[])
+                              xla_variant=[], train_pack=[])
     sz = bench_suite.sizes(quick=True)
     emitted = []
     rows = bench_suite.worker_train(args, sz, lambda res: emitted.append(len(res["rows"])))["rows"]
@@ -537,7 +583,8 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
     monkeypatch.setattr(bench_suite, "accelerated", lambda: True)
     args = argparse.Namespace(worker="train_lora", remat="auto", attention="einsum", byte_prompt=False,
                               no_attribution=False, out=str(tmp_path), previous_layouts=True,
-                              xla_variant=['{"xla_gpu_dot_merger_threshold_mb": 0}', '{"xla_gpu_no_such_flag": 1}'])
+                              xla_variant=['{"xla_gpu_dot_merger_threshold_mb": 0}', '{"xla_gpu_no_such_flag": 1}'],
+                              train_pack=[4])
     (tmp_path / "raw").mkdir()
     sz = {**bench_suite.sizes(quick=True), "steps": 1}
     rows = bench_suite.worker_train(args, sz, lambda res: None)["rows"]
@@ -550,11 +597,16 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
     assert grouped["gemm"] and grouped["gemm_separate"] and grouped["trainable"] < grouped["params"]
     # The step's device trace ran (3 more steps after the timing); a CPU trace has no GPU kernels.
     assert "no device kernels" in grouped["profile"]["error"] and "profile" not in rows[1]
-    # The step as compiled before the barrier, from the same weights: the same loss after as many steps.
-    assert grouped["previous"]["loss_rel"] <= 1e-2 and grouped["previous"]["step_s"] > 0 and "previous" not in rows[1]
+    # The step as compiled before the barrier, from the same weights: the same losses at those weights
+    # and after one update (and, at this size, after every step).
+    before = grouped["previous"]
+    assert before["passed"] and before["first_rel"] <= 1e-2 and before["update_rel"] <= 1e-2
+    assert len(before["losses"]) == len(grouped["losses"]) == 2 and before["loss_rel"] <= 1e-2
+    assert before["step_s"] > 0 and "previous" not in rows[1]
     # ... and with other XLA options: one this XLA takes, one it refuses, which costs the row nothing.
     merged, refused = grouped["variants"]
-    assert merged["options"] == {"xla_gpu_dot_merger_threshold_mb": 0} and merged["loss_rel"] <= 1e-2
+    assert merged["options"] == {"xla_gpu_dot_merger_threshold_mb": 0} and merged["passed"]
+    assert "packs" not in grouped  # the einsum attention packs nothing
     assert "No such compile option" in refused["error"] and "variants" not in rows[1]
     # ... and the optimized program its kernels are named from came back beside raw/train_lora.json.
     assert [p.name for p in (tmp_path / "raw").iterdir()] == ["train_lora_grouped.hlo.txt.gz"]
@@ -564,7 +616,7 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
                                            bench_suite.PEAKS["h100"])[0]["note"]
     grouped["step_s"] = grouped["grad_s"] + 2e-3
     assert "+ update 2.00 ms" in table() and "device profile: the trace holds no device kernels" in table()
-    assert "backward without its barrier (before session 31): " in table() and "(within 1e-2)" in table()
+    assert "backward without its barrier (before session 31): " in table() and "(both within 1e-2)" in table()
     assert 'compiled with {"xla_gpu_dot_merger_threshold_mb": 0}: ' in table()
     assert 'compiled with {"xla_gpu_no_such_flag": 1}: **FAILED**: ' in table()
     grouped["step_s"] = grouped["grad_s"] - 1e-3
@@ -803,7 +855,7 @@ def test_cudnn_is_a_side_figure_after_the_rows_unless_the_rows_use_it(monkeypatc
         order.clear()
         args = argparse.Namespace(worker="train", remat="off", attention=attention, byte_prompt=False,
                                   no_attribution=True, out="unused", previous_layouts=False,
-                              xla_variant=[])
+                              xla_variant=[], train_pack=[])
         rows = bench_suite.worker_train(args, sz, lambda res: None)["rows"]
         assert order == want and "cudnn" in rows[0]["attention_alone"]
 

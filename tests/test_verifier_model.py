@@ -254,7 +254,8 @@ def test_packed_shared_attention_equals_einsum_at_every_pack():
 def test_fused_attention_packs_rows_for_scoring_and_not_under_a_gradient(monkeypatch):
     """Where no gradient is taken (scoring) the fused attention packs as many rows as `pack_size`
     picks, so no key tensor holds a copy of the prefix per row; under a gradient it runs unpacked
-    (pack 1), forward and backward, and the gradient is still einsum's. `pack_size` by hand, in
+    (pack 1, `TRAIN_PACK`), or at another `TRAIN_PACK`, forward and backward, and the gradient is
+    still einsum's. `pack_size` by hand, in
     bytes per group (C/p (pL + T) (4 kv hd 2 + pL H (2 + 4 hd / 300))): at the llava-7b scoring
     shape, 16 candidates, L 33, T 636, 32 heads of 128: p = 16 costs 1,164 x 95,396 = 111 M
     against 16 x 669 x 36,682 = 393 M for p = 1; with a long suffix over a short prefix (C 4, L 64,
@@ -283,6 +284,10 @@ def test_fused_attention_packs_rows_for_scoring_and_not_under_a_gradient(monkeyp
     got, want = grad("xla"), grad("einsum")
     assert packs == [1]
     assert all(_rel(a, b) <= 1e-5 for a, b in zip(got, want))
+    # A training pack other than 1 (what `bench_suite --train-pack` times): the same gradient.
+    packs.clear()
+    monkeypatch.setattr(decoder, "TRAIN_PACK", 4)
+    assert packs == [] and all(_rel(a, b) <= 1e-5 for a, b in zip(grad("xla"), want)) and packs == [4]
 
 
 def _softmax_attention(q, k, v, mask, shared):

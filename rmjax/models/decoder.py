@@ -244,7 +244,7 @@ def _fused_attention(q, k, v, mask, shared, impl: str, pad_to: int | None = None
       row's own keys, the same for every row: leading dims 1) goes in as an additive bias shared
       by the batch, the prefix's padding as one padding length per batch entry, with rows packed
       into query sequences (`_shared_packed`): as many rows a sequence as `pack_size` finds
-      fastest where no gradient is taken (scoring), one under differentiation (training); see
+      fastest where no gradient is taken (scoring), `TRAIN_PACK` under differentiation (training); see
       `_shared_block`. cuDNN with a bias in training takes only even lengths (an H100 refused
       491), so for "cudnn" query and key lengths are padded to a multiple of `pad_to` (default 8):
       padded keys lie beyond the padding length, padded queries read every key and their outputs
@@ -346,13 +346,22 @@ def pack_choices(c: int) -> list[int]:
     return sorted({p for p in range(1, c + 1) if c % p == 0} | {1 << i for i in range(c.bit_length()) if 1 << i < c})
 
 
+# Rows packed a query sequence where a gradient is taken (`_shared_block_fwd`). Packing copies the
+# prefix fewer times and makes fewer, longer query sequences (an H100 ran cuDNN's forward at
+# llava-7b's scoring shapes in 19.2 ms unpacked, 10.4-11.5 ms at packs 2-16), but cuDNN's backward
+# also writes the gradient of the larger bias. 1 until a GPU run of the training step times other
+# packs beside it (`bench_suite --train-pack`, through `bench_train.training_pack`).
+TRAIN_PACK = 1
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6))
 def _shared_block(q, k, v, mask, shared, impl: str, pad_to: int):
-    """`_shared_packed` at `pack_size` where no gradient is taken, at pack = 1 where one is; every
-    pack computes the same function. Scoring (forward only, many candidates over a long prefix:
-    C = 16, L = 33, T = 643 for llava-7b) is bound by copying the prefix C times, which packing
-    removes; in training the larger bias would be differentiated too (cuDNN's backward writes its
-    gradient), so training keeps pack = 1, its forward and backward unchanged by this dispatch."""
+    """`_shared_packed` at `pack_size` where no gradient is taken, at `TRAIN_PACK` where one is;
+    every pack computes the same function. Scoring (forward only, many candidates over a long
+    prefix: C = 16, L = 33, T = 643 for llava-7b) is bound by copying the prefix C times, which
+    packing removes; in training the larger bias would be differentiated too (cuDNN's backward
+    writes its gradient), so training packs as `TRAIN_PACK` says, its forward and backward the
+    same pack."""
     g, c, length, kv, r, hd = q.shape
     p = pack_size(c, length, shared[0].shape[1], kv, kv * r, hd, jnp.dtype(q.dtype).itemsize)
     return _shared_packed(q, k, v, mask, shared, impl, pad_to, p)
@@ -360,7 +369,8 @@ def _shared_block(q, k, v, mask, shared, impl: str, pad_to: int):
 
 def _shared_block_fwd(q, k, v, mask, shared, impl, pad_to):
     sk, sv, smask = shared
-    out, pullback = jax.vjp(lambda *a: _shared_packed(*a[:3], mask, (*a[3:], smask), impl, pad_to),
+    pack = min(TRAIN_PACK, q.shape[1])
+    out, pullback = jax.vjp(lambda *a: _shared_packed(*a[:3], mask, (*a[3:], smask), impl, pad_to, pack),
                             q, k, v, sk, sv)
     return out, pullback  # a pytree of the unpacked layout's residuals
 
