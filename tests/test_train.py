@@ -619,3 +619,20 @@ def test_atomically_written_files_get_the_mode_open_would_give_them(tmp_path):
         f.write("x")
     mode = lambda name: stat.S_IMODE(os.stat(tmp_path / name).st_mode)  # noqa: E731
     assert mode("config.json") == mode("plain.txt") == FILE_MODE
+
+
+def test_training_with_einsum_attention_on_a_gpu_gets_a_note_naming_cudnn():
+    """`rmjax verifier train` notes, before training, that a bf16 run on a GPU could use cuDNN's
+    flash attention (the same function, faster there); nothing on a CPU, for a run already on
+    cuDNN, or in fp32, which cuDNN's flash attention does not take."""
+    import dataclasses
+
+    from experiments.verifier_cli import attention_note
+    from rmjax.models.verifier import verifier_preset
+
+    bf16 = verifier_preset("tiny", dtype="bfloat16")
+    note = attention_note(bf16, "gpu")
+    assert "--set model.attention=cudnn" in note and "H100" in note
+    assert attention_note(bf16, "cpu") is None
+    assert attention_note(dataclasses.replace(bf16, attention="cudnn"), "gpu") is None
+    assert attention_note(verifier_preset("tiny", dtype="float32"), "gpu") is None
