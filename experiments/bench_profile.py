@@ -357,6 +357,38 @@ def lines(profile: dict, what: str = "the step") -> list[str]:
     return out
 
 
+# Where XLA roots the fused optimizer update of a train step: optax's `apply_updates`
+# (optax/_src/update.py), which the traffic's fusion sources name by file and line.
+OPTIMIZER_SOURCE = "update.py:"
+
+
+def kernel_floor(profile: dict, flops: float, peak: dict | None) -> dict | None:
+    """The least time a traced train step could take keeping the kernels it cannot do without as
+    they ran: its matmul and attention kernels' measured time, plus its optimizer's bytes
+    (`OPTIMIZER_SOURCE` fusions) at the card's full bandwidth, with every other kernel and every
+    gap at zero; and the MFU of `flops` that allows. None without a trace (or a peak)."""
+    cats = profile.get("by_category_s")
+    if "error" in profile or not cats or not peak:
+        return None
+    opt = sum(t["bytes"] for t in profile.get("traffic", {}).get("fusion_top", []) if OPTIMIZER_SOURCE in t["source"])
+    out = {"matmul_s": cats.get("matmul", 0.0), "attention_s": cats.get("attention", 0.0),
+           "optimizer_bytes": opt, "optimizer_s": opt / peak["hbm"]}
+    out["seconds"] = out["matmul_s"] + out["attention_s"] + out["optimizer_s"]
+    out["mfu"] = flops / out["seconds"] / peak["bf16"]
+    return out
+
+
+def kernel_floor_line(floor: dict) -> str:
+    """`kernel_floor`'s result as a note line for bench.md."""
+    line = (f"the kernels it cannot do without, as they ran: matmuls {floor['matmul_s'] * 1e3:.2f} ms + attention "
+            f"{floor['attention_s'] * 1e3:.2f} ms + the optimizer's {floor['optimizer_bytes'] / 1e9:.2f} GB at the "
+            f"card's bandwidth {floor['optimizer_s'] * 1e3:.2f} ms = {floor['seconds'] * 1e3:.2f} ms, so at most "
+            f"{100 * floor['mfu']:.1f}% MFU with every other kernel and gap at zero")
+    if not floor["attention_s"]:  # a materialized attention: its products are matmuls, its softmax generated kernels
+        line += " (no attention kernels: the attention's score-sized softmax passes are left out, so this bound is loose)"
+    return line
+
+
 def _short(source: str) -> str:
     """An HLO source shortened for a table note: the op's last two name parts and the file's name."""
     op, _, at = source.partition(" at ")

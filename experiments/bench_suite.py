@@ -892,9 +892,13 @@ def rows_train(jobs_out, peak) -> list[dict]:
                 shown.append(f"{impl} {_seconds(a['seconds'])}{verdict}")
             note += "; decoder attention alone, forward + backward over all layers: " + ", ".join(shown)
         if r.get("profile"):
+            from experiments.bench_profile import kernel_floor, kernel_floor_line
             from experiments.bench_profile import lines as profile_lines
 
             note += "; " + " ".join(profile_lines(r["profile"]))
+            floor = kernel_floor(r["profile"], w["flops"], peak)
+            if floor:
+                note += "; " + kernel_floor_line(floor)
         others = ([(r["previous"]["what"], r["previous"])] if r.get("previous") else []) \
             + [(f"compiled with {json.dumps(v['options'])}", v) for v in r.get("variants", [])] \
             + [(f"{v['pack']} rows a query sequence under the gradient (against {v['default']})", v)

@@ -261,6 +261,29 @@ ENTRY %main (a: bf16[64,33,2048], b: f32[8]) -> f32[64,33] {
     assert gzip.decompress(path.read_bytes()).decode() == text
 
 
+def test_kernel_floor_keeps_the_steps_matmul_attention_and_optimizer_kernels():
+    """`kernel_floor`: a traced step's matmul and attention kernel time as measured, plus its
+    optimizer fusions' bytes at the card's bandwidth, and the MFU that allows; by hand, with
+    session 32's `1b` cuDNN step on an H100: 33.07 + 15.48 ms + 29.34 GB / 3.35 TB/s (8.758 ms)
+    = 57.308 ms, and 24.71 TFLOP / 57.308 ms / 989 TFLOP/s = 43.6%. Fusions of other sources
+    count nothing; a materialized attention (no attention kernels) is flagged as a loose bound."""
+    from experiments.bench_profile import kernel_floor, kernel_floor_line
+    from experiments.bench_suite import PEAKS
+
+    profile = {"by_category_s": {"matmul": 33.07e-3, "other": 25.78e-3, "attention": 15.48e-3},
+               "traffic": {"fusion_top": [{"source": "jit(step)/add at update.py:42", "bytes": 29.34e9, "kernels": 387},
+                                          {"source": "jvp()/mul at decoder.py:457", "bytes": 3.0e9, "kernels": 22}]}}
+    floor = kernel_floor(profile, 24.71e12, PEAKS["h100"])
+    assert abs(floor["optimizer_s"] - 29.34e9 / 3.35e12) < 1e-9 and floor["optimizer_bytes"] == 29.34e9
+    assert abs(floor["seconds"] - 57.308e-3) < 1e-5 and abs(floor["mfu"] - 0.436) < 5e-4
+    line = kernel_floor_line(floor)
+    assert "= 57.31 ms, so at most 43.6% MFU" in line and "loose" not in line
+    einsum = {**profile, "by_category_s": {"matmul": 42.81e-3, "other": 36.56e-3}}
+    assert "loose" in kernel_floor_line(kernel_floor(einsum, 24.71e12, PEAKS["h100"]))
+    assert kernel_floor({"error": "no device kernels"}, 1e12, PEAKS["h100"]) is None
+    assert kernel_floor(profile, 1e12, None) is None
+
+
 def test_hlo_traffic_counts_each_kernels_bytes_by_kind(tmp_path, capsys):
     """The bytes each kernel of a compiled program moves, by hand on a small entry computation: a
     fusion's result plus its operands, a parameter it only slices as the slices; cuBLAS calls and
