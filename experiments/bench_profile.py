@@ -366,13 +366,16 @@ def kernel_floor(profile: dict, flops: float, peak: dict | None) -> dict | None:
     """The least time a traced train step could take keeping the kernels it cannot do without as
     they ran: its matmul and attention kernels' measured time, plus its optimizer's bytes
     (`OPTIMIZER_SOURCE` fusions) at the card's full bandwidth, with every other kernel and every
-    gap at zero; and the MFU of `flops` that allows. None without a trace (or a peak)."""
+    gap at zero; and the MFU of `flops` that allows. A lower bound on the time: the optimizer's
+    bytes are those of the traffic's top sources rooted in `apply_updates` (`optimizer_found`
+    False: none there, so not counted). None without a trace, the program's traffic (traces
+    before session 31 have none) or a peak."""
     cats = profile.get("by_category_s")
-    if "error" in profile or not cats or not peak:
+    if "error" in profile or not cats or not peak or "traffic" not in profile:
         return None
-    opt = sum(t["bytes"] for t in profile.get("traffic", {}).get("fusion_top", []) if OPTIMIZER_SOURCE in t["source"])
+    opt = [t["bytes"] for t in profile["traffic"].get("fusion_top", []) if OPTIMIZER_SOURCE in t["source"]]
     out = {"matmul_s": cats.get("matmul", 0.0), "attention_s": cats.get("attention", 0.0),
-           "optimizer_bytes": opt, "optimizer_s": opt / peak["hbm"]}
+           "optimizer_bytes": sum(opt), "optimizer_s": sum(opt) / peak["hbm"], "optimizer_found": bool(opt)}
     out["seconds"] = out["matmul_s"] + out["attention_s"] + out["optimizer_s"]
     out["mfu"] = flops / out["seconds"] / peak["bf16"]
     return out
@@ -386,6 +389,8 @@ def kernel_floor_line(floor: dict) -> str:
             f"{100 * floor['mfu']:.1f}% MFU with every other kernel and gap at zero")
     if not floor["attention_s"]:  # a materialized attention: its products are matmuls, its softmax generated kernels
         line += " (no attention kernels: the attention's score-sized softmax passes are left out, so this bound is loose)"
+    if not floor.get("optimizer_found", True):
+        line += " (no optimizer fusion among the traffic's top sources, so its bytes are not counted)"
     return line
 
 

@@ -408,8 +408,10 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
         if packs and cfg.attention != "einsum":  # only the fused attention packs rows
             from rmjax.models.decoder import TRAIN_PACK
 
-            out["packs"] = [{"pack": n, "default": TRAIN_PACK, **_step_variant(cfg, mode, batch, sz, losses,
-                                                        context=functools.partial(bench_train.training_pack, n))}
+            # A pack above K runs as K (`decoder._shared_block_fwd`): the row says what ran.
+            out["packs"] = [{"pack": min(n, k), "asked": n, "default": TRAIN_PACK,
+                             **_step_variant(cfg, mode, batch, sz, losses,
+                                             context=functools.partial(bench_train.training_pack, n))}
                             for n in packs]
     return out
 
@@ -453,7 +455,7 @@ def variant_verdict(v: dict) -> str:
             "(within 1e-2)" if v["loss_rel"] <= LOSS_TOLERANCE else "**FAILED** (over 1e-2)")
     return (f"loss rel. diff at the initial weights {v['first_rel']:.1e}, after one update {v['update_rel']:.1e} "
             + ("(both within 1e-2)" if v["passed"] else "**FAILED** (over 1e-2)")
-            + f", after {len(v['losses']) - 1} updates {v['loss_rel']:.1e}")
+            + f", after {len(v['losses']) - 1} update{'s' if len(v['losses']) > 2 else ''} {v['loss_rel']:.1e}")
 
 
 def worker_sim(args, sz, emit) -> dict:
@@ -901,8 +903,9 @@ def rows_train(jobs_out, peak) -> list[dict]:
                 note += "; " + kernel_floor_line(floor)
         others = ([(r["previous"]["what"], r["previous"])] if r.get("previous") else []) \
             + [(f"compiled with {json.dumps(v['options'])}", v) for v in r.get("variants", [])] \
-            + [(f"{v['pack']} rows a query sequence under the gradient (against {v['default']})", v)
-               for v in r.get("packs", [])]
+            + [(f"{v['pack']} rows a query sequence under the gradient"
+                + (f" (asked {v['asked']}: a group has only K)" if v.get("asked", v["pack"]) != v["pack"] else "")
+                + f" (against {v['default']})", v) for v in r.get("packs", [])]
         for what, v in others if step else ():
             note += (f"; {what}: " + (f"**FAILED**: {v['error'][:200]}" if "error" in v else
                                       f"{_seconds(v['step_s'])} against {_seconds(step)}, {variant_verdict(v)}"))
@@ -1132,9 +1135,10 @@ def main(argv=None) -> int:
                         "(and the --only paths' jobs a cut-off call left only in OUT/raw)")
     p.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    if args.train_pack and (args.attention == "einsum" or min(args.train_pack) < 1):
-        p.error(f"--train-pack {args.train_pack}: packs are whole numbers >= 1, and only a fused attention packs "
-                f"rows (add --attention cudnn, or xla)")
+    if args.train_pack and min(args.train_pack) < 1:
+        p.error(f"--train-pack {args.train_pack}: a pack is a number of candidate rows, 1 or more")
+    if args.train_pack and args.attention == "einsum":
+        p.error("--train-pack: only a fused attention packs rows; add --attention cudnn (or xla)")
     started = time.perf_counter() - (max(0.0, time.time() - args.since) if args.since else 0.0)
     args.out = os.path.abspath(args.out)
     if args.worker:

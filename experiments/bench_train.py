@@ -126,8 +126,9 @@ def einsum_backward_without_barrier():
 @contextlib.contextmanager
 def training_pack(pack: int):
     """While open, a fused attention under a gradient packs `pack` candidate rows a query sequence
-    (`decoder.TRAIN_PACK`; the same function at every pack). A step traced inside is that
-    program, timed beside the one at the default pack in the same call."""
+    (`decoder.TRAIN_PACK`, read when the step is traced; the same function at every pack). A step
+    first traced inside is that program, timed beside the one at the default pack in the same
+    call: `make_step` builds a new jitted step each time, so nothing traced before is reused."""
     from rmjax.models import decoder
 
     saved = decoder.TRAIN_PACK

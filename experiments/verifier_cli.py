@@ -47,12 +47,12 @@ def verifier_task(model_cfg, seed: int):
                 prepare=prepare, trainable=trainable_filter(model_cfg.lora))
 
 
-def attention_note(model_cfg, backend: str) -> str | None:
-    """A note for a run about to train with the einsum attention on an NVIDIA GPU, where cuDNN's
-    flash attention computes the same function faster (measured on an H100, BENCHMARKS.md); None
-    where there is nothing to say (another device, another attention, or fp32, which cuDNN's flash
-    attention does not take)."""
-    if backend != "gpu" or model_cfg.attention != "einsum" or model_cfg.dtype != "bfloat16":
+def attention_note(model_cfg, device_kind: str) -> str | None:
+    """A note for a run about to train with the einsum attention on an NVIDIA GPU (`device_kind`:
+    `jax.devices()[0].device_kind`), where cuDNN's flash attention computes the same function
+    faster (measured on an H100, BENCHMARKS.md); None where there is nothing to say (another
+    device, another attention, or fp32, which cuDNN's flash attention does not take)."""
+    if "nvidia" not in device_kind.lower() or model_cfg.attention != "einsum" or model_cfg.dtype != "bfloat16":
         return None
     return ("rmjax: note: model.attention is einsum on a GPU; --set model.attention=cudnn computes the same function "
             "with cuDNN's flash attention, 12-21% less time a grouped training step on an H100 (BENCHMARKS.md)")
@@ -103,7 +103,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if cfg.groups_per_batch > groups:  # allowed (a small data-scaling subset on many devices), but said
         print(f"rmjax: note: groups_per_batch {cfg.groups_per_batch} is more than the {groups} groups in --prefs: "
               f"every batch repeats groups", file=sys.stderr)
-    note = attention_note(model_cfg, jax.default_backend())
+    note = attention_note(model_cfg, jax.devices()[0].device_kind)
     if note:
         print(note, file=sys.stderr)
     from rmjax.train import check_checkpoint_fits, checkpoint_steps

@@ -282,6 +282,11 @@ def test_kernel_floor_keeps_the_steps_matmul_attention_and_optimizer_kernels():
     assert "loose" in kernel_floor_line(kernel_floor(einsum, 24.71e12, PEAKS["h100"]))
     assert kernel_floor({"error": "no device kernels"}, 1e12, PEAKS["h100"]) is None
     assert kernel_floor(profile, 1e12, None) is None
+    # A trace stored before the program's traffic was counted has no optimizer bytes to add: no bound.
+    assert kernel_floor({"by_category_s": profile["by_category_s"]}, 24.71e12, PEAKS["h100"]) is None
+    # One whose optimizer is not among the traffic's top sources says it left the optimizer out.
+    elsewhere = {**profile, "traffic": {"fusion_top": profile["traffic"]["fusion_top"][1:]}}
+    assert "its bytes are not counted" in kernel_floor_line(kernel_floor(elsewhere, 24.71e12, PEAKS["h100"]))
 
 
 def test_hlo_traffic_counts_each_kernels_bytes_by_kind(tmp_path, capsys):
@@ -362,15 +367,16 @@ def test_xla_variants_are_checked_before_anything_runs(tmp_path, capsys):
 
 def test_train_packs_are_checked_before_anything_runs(tmp_path, capsys):
     """`--train-pack` packs a fused attention's rows: with the einsum attention, or below 1, it is
-    exit 2 naming what to add, before a job starts; a good one reaches the train worker's command line."""
+    exit 2 saying what to change, before a job starts; a good one reaches the train worker's command line."""
     import argparse
 
     from experiments import bench_suite
 
-    for bad in (["--train-pack", "4"], ["--attention", "cudnn", "--train-pack", "0"]):
+    for bad, want in ((["--train-pack", "4"], "add --attention cudnn"),
+                      (["--attention", "cudnn", "--train-pack", "0"], "1 or more")):
         with pytest.raises(SystemExit) as e:
             bench_suite.main(["--out", str(tmp_path / "o"), "--only", "train", *bad])
-        assert e.value.code == 2 and "--attention cudnn" in capsys.readouterr().err
+        assert e.value.code == 2 and want in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
     args = argparse.Namespace(
         byte_prompt=False, previous_layouts=False, xla_variant=[], train_pack=[4, 8], out="o", task="t", quick=True,
@@ -383,8 +389,8 @@ def test_a_packed_training_step_is_timed_beside_and_held_to_the_unpacked_one(mon
     """`--train-pack P`: the grouped step with the fused attention packing P candidate rows a query
     sequence under the gradient (`bench_train.training_pack`) runs the attention at that pack,
     forward and backward, from the same weights as the row's step (pack 1), and its losses at
-    those weights and after one update equal the row's (fp32 here, so to rounding); the table
-    notes both, and the pack goes back to 1 after."""
+    those weights and after one update equal the row's (fp32 here, so to rounding), and its
+    verdict names both; a pack above K runs as K and says so; the pack goes back to 1 after."""
     from experiments import bench_suite, bench_train
     from rmjax.models import decoder
     from rmjax.models.verifier import verifier_preset
@@ -395,13 +401,14 @@ def test_a_packed_training_step_is_timed_beside_and_held_to_the_unpacked_one(mon
     packs, real = [], decoder._shared_packed
     monkeypatch.setattr(decoder, "_shared_packed", lambda *a: packs.append(a[-1] if len(a) == 8 else 1) or real(*a))
     out = bench_suite._train_row(cfg, "grouped", batch, sz, attribute=False, profile=False, gemm_dtype=None,
-                                 prefix=0, suffix=0, packs=[4])
-    assert decoder.TRAIN_PACK == 1 and set(packs) == {1, 4}  # the row's step at 1, the variant's at 4
-    (packed,) = out["packs"]
+                                 prefix=0, suffix=0, packs=[4, 16])
+    assert decoder.TRAIN_PACK == 1 and set(packs) == {1, 4, sz["k"]}  # the row's step at 1, the variants' at 4, K
+    packed, capped = out["packs"]
     assert packed["pack"] == 4 and packed["default"] == 1 and packed["passed"]
     assert packed["first_rel"] <= 1e-5 and packed["update_rel"] <= 1e-4, packed
+    assert (capped["pack"], capped["asked"]) == (sz["k"], 16) and capped["passed"]  # a pack above K runs as K
     note = bench_suite.variant_verdict(packed)
-    assert "at the initial weights" in note and "(both within 1e-2)" in note and "after 1 updates" in note
+    assert "at the initial weights" in note and "(both within 1e-2)" in note and "after 1 update " in note
     # A result stored before session 32 kept only the last loss, its check then.
     assert bench_suite.variant_verdict({"loss_rel": 0.079}) == "loss rel. diff 7.9e-02 **FAILED** (over 1e-2)"
 

@@ -622,17 +622,17 @@ def test_atomically_written_files_get_the_mode_open_would_give_them(tmp_path):
 
 
 def test_training_with_einsum_attention_on_a_gpu_gets_a_note_naming_cudnn():
-    """`rmjax verifier train` notes, before training, that a bf16 run on a GPU could use cuDNN's
-    flash attention (the same function, faster there); nothing on a CPU, for a run already on
-    cuDNN, or in fp32, which cuDNN's flash attention does not take."""
+    """`rmjax verifier train` notes, before training, that a bf16 run on an NVIDIA GPU could use
+    cuDNN's flash attention (the same function, faster there); nothing on a CPU or another GPU,
+    for a run already on cuDNN, or in fp32, which cuDNN's flash attention does not take."""
     import dataclasses
 
     from experiments.verifier_cli import attention_note
     from rmjax.models.verifier import verifier_preset
 
     bf16 = verifier_preset("tiny", dtype="bfloat16")
-    note = attention_note(bf16, "gpu")
+    note = attention_note(bf16, "NVIDIA H100 80GB HBM3")
     assert "--set model.attention=cudnn" in note and "H100" in note
-    assert attention_note(bf16, "cpu") is None
-    assert attention_note(dataclasses.replace(bf16, attention="cudnn"), "gpu") is None
-    assert attention_note(verifier_preset("tiny", dtype="float32"), "gpu") is None
+    assert attention_note(bf16, "cpu") is None and attention_note(bf16, "AMD Instinct MI300X") is None
+    assert attention_note(dataclasses.replace(bf16, attention="cudnn"), "NVIDIA H100 80GB HBM3") is None
+    assert attention_note(verifier_preset("tiny", dtype="float32"), "NVIDIA H100 80GB HBM3") is None

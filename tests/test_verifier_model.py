@@ -287,7 +287,7 @@ def test_fused_attention_packs_rows_for_scoring_and_not_under_a_gradient(monkeyp
     # A training pack other than 1 (what `bench_suite --train-pack` times): the same gradient.
     packs.clear()
     monkeypatch.setattr(decoder, "TRAIN_PACK", 4)
-    assert packs == [] and all(_rel(a, b) <= 1e-5 for a, b in zip(grad("xla"), want)) and packs == [4]
+    assert all(_rel(a, b) <= 1e-5 for a, b in zip(grad("xla"), want)) and packs == [4]
 
 
 def _softmax_attention(q, k, v, mask, shared):

@@ -372,7 +372,7 @@ def _shared_block_fwd(q, k, v, mask, shared, impl, pad_to):
     pack = min(TRAIN_PACK, q.shape[1])
     out, pullback = jax.vjp(lambda *a: _shared_packed(*a[:3], mask, (*a[3:], smask), impl, pad_to, pack),
                             q, k, v, sk, sv)
-    return out, pullback  # a pytree of the unpacked layout's residuals
+    return out, pullback  # a pytree of the residuals of the layout at `pack`
 
 
 def _shared_block_bwd(impl, pad_to, pullback, dout):
