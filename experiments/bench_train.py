@@ -106,6 +106,18 @@ def make_step(cfg, mode: str, parts: bool = False, abstract: bool = False, compi
 
 
 @contextlib.contextmanager
+def _decoder_with(name: str, value):
+    """While open, `rmjax.models.decoder.<name>` is `value` (read when a step is traced); restored after."""
+    from rmjax.models import decoder
+
+    saved = getattr(decoder, name)
+    setattr(decoder, name, value)
+    try:
+        yield
+    finally:
+        setattr(decoder, name, saved)
+
+
 def einsum_backward_without_barrier():
     """While open, the decoder's einsum attention as it was before session 31: the same forward and
     gradients, its backward's recompute not tied to its cotangent (`decoder._einsum_attention_bwd`),
@@ -113,30 +125,17 @@ def einsum_backward_without_barrier():
     timed beside the current one in the same call."""
     from rmjax.models import decoder
 
-    saved = decoder._einsum_attention
-    earlier = jax.custom_vjp(saved.fun)
+    earlier = jax.custom_vjp(decoder._einsum_attention.fun)
     earlier.defvjp(decoder._einsum_attention_fwd, decoder._einsum_backward)
-    decoder._einsum_attention = earlier
-    try:
-        yield
-    finally:
-        decoder._einsum_attention = saved
+    return _decoder_with("_einsum_attention", earlier)
 
 
-@contextlib.contextmanager
 def training_pack(pack: int):
     """While open, a fused attention under a gradient packs `pack` candidate rows a query sequence
     (`decoder.TRAIN_PACK`, read when the step is traced; the same function at every pack). A step
     first traced inside is that program, timed beside the one at the default pack in the same
     call: `make_step` builds a new jitted step each time, so nothing traced before is reused."""
-    from rmjax.models import decoder
-
-    saved = decoder.TRAIN_PACK
-    decoder.TRAIN_PACK = pack
-    try:
-        yield
-    finally:
-        decoder.TRAIN_PACK = saved
+    return _decoder_with("TRAIN_PACK", pack)
 
 
 def time_step(step, state, args, steps: int, after: Callable | None = None, losses: list | None = None):
