@@ -326,10 +326,14 @@ def worker_train(args, sz, emit) -> dict:
                     # The trace costs 3 steps, so --no-attribution keeps it; the optimized program it
                     # reads its kernels' names from comes back beside raw/NAME.json.
                     hlo = os.path.join(args.out, "raw", f"{args.worker}_{mode}.hlo.txt.gz")
+                    # The row so far goes out before each side variant is built, so a job killed
+                    # at its time limit in one of them keeps the row's own figures.
+                    so_far = lambda done, row=row: emit({"rows": rows + [{**row, **done}]})  # noqa: E731
                     row.update(_train_row(cfg, mode, batch, sz, attribute=attribute, profile=mode == "grouped" and gpu,
                                           gemm_dtype=jnp.bfloat16 if gpu else jnp.float32, prefix=prefix, suffix=suffix,
                                           hlo_path=hlo, previous=args.previous_layouts,
-                                          variants=[json.loads(v) for v in args.xla_variant], packs=args.train_pack))
+                                          variants=[json.loads(v) for v in args.xla_variant], packs=args.train_pack,
+                                          on_update=so_far))
                 except Exception as e:  # noqa: BLE001 -- one OOM row must not end the others
                     if not is_oom(e):
                         raise
@@ -355,14 +359,15 @@ def worker_train(args, sz, emit) -> dict:
 
 def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gemm_dtype, prefix: int,
                suffix: int, hlo_path: str | None = None, previous: bool = False,
-               variants: list[dict] = (), packs: list[int] = ()) -> dict:
+               variants: list[dict] = (), packs: list[int] = (), on_update=None) -> dict:
     """One train row's measurements: the step's time (and, with `attribute`, its parts and its
     Linear matmuls timed alone; with `profile`, a device trace of 3 more steps, the step's optimized
     HLO kept gzipped at `hlo_path`; with `previous`, the grouped einsum step as compiled before
     session 31, for each of `variants` (XLA options) the grouped step compiled with them, and for a
     fused attention, for each of `packs`, the grouped step with that many rows a query sequence
     (`bench_train.training_pack`), each timed after it); for a fused attention, the loss against
-    einsum's on the same weights."""
+    einsum's on the same weights. `on_update(out)` is called with what is measured so far once the
+    step is timed and after each of those side variants."""
     from experiments import bench_train
     from experiments.bench_profile import device_profile
 
@@ -395,6 +400,8 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
     out.update(step_s=dt, comparisons=comps, comparisons_per_s=comps / dt, xla_flops=flops, loss=loss,
                losses=losses, compile_s=compile_s)
     del step, state
+    update = on_update or (lambda done: None)
+    update(out)
     if mode == "grouped":
         # Other programs of the same step, each from the same initial weights, timed after it: its
         # losses at those weights and after one update must agree to bf16 rounding.
@@ -402,17 +409,20 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
             out["previous"] = {"what": "the einsum attention's backward without its barrier (before session 31)",
                                **_step_variant(cfg, mode, batch, sz, losses,
                                                context=bench_train.einsum_backward_without_barrier)}
-        if variants:
-            out["variants"] = [{"options": o, **_step_variant(cfg, mode, batch, sz, losses, options=o)}
-                               for o in variants]
-        if packs and cfg.attention != "einsum":  # only the fused attention packs rows
+            update(out)
+        for o in variants:
+            out.setdefault("variants", []).append({"options": o, **_step_variant(cfg, mode, batch, sz, losses,
+                                                                                 options=o)})
+            update(out)
+        if cfg.attention != "einsum":  # only the fused attention packs rows
             from rmjax.models.decoder import TRAIN_PACK
 
-            # A pack above K runs as K (`decoder._shared_block_fwd`): the row says what ran.
-            out["packs"] = [{"pack": min(n, k), "asked": n, "default": TRAIN_PACK,
-                             **_step_variant(cfg, mode, batch, sz, losses,
-                                             context=functools.partial(bench_train.training_pack, n))}
-                            for n in packs]
+            for n in packs:  # a pack above K runs as K (`decoder._shared_block_fwd`): the row says what ran
+                out.setdefault("packs", []).append(
+                    {"pack": min(n, k), "asked": n, "default": TRAIN_PACK,
+                     **_step_variant(cfg, mode, batch, sz, losses,
+                                     context=functools.partial(bench_train.training_pack, n))})
+                update(out)
     return out
 
 

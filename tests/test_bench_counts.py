@@ -2,6 +2,8 @@
 
 The floors and MFU figures in BENCHMARKS.md are only as good as these counts."""
 
+import copy
+
 import jax
 import pytest
 
@@ -390,7 +392,9 @@ def test_a_packed_training_step_is_timed_beside_and_held_to_the_unpacked_one(mon
     sequence under the gradient (`bench_train.training_pack`) runs the attention at that pack,
     forward and backward, from the same weights as the row's step (pack 1), and its losses at
     those weights and after one update equal the row's (fp32 here, so to rounding), and its
-    verdict names both; a pack above K runs as K and says so; the pack goes back to 1 after."""
+    verdict names both; a pack above K runs as K and says so; the pack goes back to 1 after. The
+    row's own figures are handed out before the first variant is built, then once after each, so
+    that a job killed in a variant keeps them."""
     from experiments import bench_suite, bench_train
     from rmjax.models import decoder
     from rmjax.models.verifier import verifier_preset
@@ -400,9 +404,13 @@ def test_a_packed_training_step_is_timed_beside_and_held_to_the_unpacked_one(mon
     batch = bench_train.inputs(cfg, sz["groups"], sz["k"])
     packs, real = [], decoder._shared_packed
     monkeypatch.setattr(decoder, "_shared_packed", lambda *a: packs.append(a[-1] if len(a) == 8 else 1) or real(*a))
+    updates = []
     out = bench_suite._train_row(cfg, "grouped", batch, sz, attribute=False, profile=False, gemm_dtype=None,
-                                 prefix=0, suffix=0, packs=[4, 16])
+                                 prefix=0, suffix=0, packs=[4, 16],
+                                 on_update=lambda done: updates.append(copy.deepcopy(done)))
     assert decoder.TRAIN_PACK == 1 and set(packs) == {1, 4, sz["k"]}  # the row's step at 1, the variants' at 4, K
+    assert [len(u.get("packs", [])) for u in updates] == [0, 1, 2] and updates[-1] == out
+    assert updates[0]["step_s"] == out["step_s"] and updates[0]["losses"] == out["losses"]
     packed, capped = out["packs"]
     assert packed["pack"] == 4 and packed["default"] == 1 and packed["passed"]
     assert packed["first_rel"] <= 1e-5 and packed["update_rel"] <= 1e-4, packed
@@ -617,8 +625,14 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
                               train_pack=[4])
     (tmp_path / "raw").mkdir()
     sz = {**bench_suite.sizes(quick=True), "steps": 1}
-    rows = bench_suite.worker_train(args, sz, lambda res: None)["rows"]
+    emitted = []
+    rows = bench_suite.worker_train(args, sz, lambda res: emitted.append(copy.deepcopy(res["rows"])))["rows"]
     assert [r["mode"] for r in rows] == ["grouped", "per-pair"] and not any("error" in r for r in rows)
+    # The grouped row went out timed before its side variants were built, and again after each.
+    firsts = [e[0] for e in emitted if len(e) == 1]
+    assert firsts[0]["step_s"] == rows[0]["step_s"] and "previous" not in firsts[0] and "variants" not in firsts[0]
+    assert [len(e.get("variants", [])) for e in firsts] == [0, 0, 1, 2, 2]
+    assert firsts[-1]["variants"] == rows[0]["variants"]
     grouped = rows[0]
     assert grouped["config"]["dtype"] == "bfloat16" and grouped["config"]["param_dtype"] == "bfloat16"
     assert "error" in grouped["attention_alone"]["cudnn"]  # tried; the CPU has no cuDNN
