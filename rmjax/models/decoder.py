@@ -349,8 +349,10 @@ def pack_choices(c: int) -> list[int]:
 # Rows packed a query sequence where a gradient is taken (`_shared_block_fwd`). Packing copies the
 # prefix fewer times and makes fewer, longer query sequences (an H100 ran cuDNN's forward at
 # llava-7b's scoring shapes in 19.2 ms unpacked, 10.4-11.5 ms at packs 2-16), but cuDNN's backward
-# also writes the gradient of the larger bias. 1 until a GPU run of the training step times other
-# packs beside it (`bench_suite --train-pack`, through `bench_train.training_pack`).
+# also writes the gradient of the larger bias. On an H100 (`bench_suite --train-pack`, through
+# `bench_train.training_pack`; BENCHMARKS.md, session 33) the `1b` grouped step took 83.19 ms at
+# pack 1, 132.45 ms at 2, 78.87 ms at 4 and 77.92 ms at 8: not monotonic, so no pack is carried to
+# shapes it was not timed at. 1 until the llava-7b + LoRA step has been timed at 8 beside 1.
 TRAIN_PACK = 1
 
 
