@@ -337,7 +337,7 @@ def time_gemms(shapes: dict, dtype=jnp.bfloat16, repeats: int = 5) -> dict:
         total += count * dt
         del a, b
     flops = sum(2 * m * kk * n * c for (m, kk, n), c in shapes.items())
-    return {"seconds": total, "flops": float(flops), "shapes": per}
+    return {"seconds": total, "flops": float(flops), "shapes": per, "repeats": repeats}
 
 
 def attention_calls(cfg, groups: int, k: int, prefix: int, suffix: int, mode: str) -> list[dict]:

@@ -26,6 +26,8 @@ def enable() -> str | None:
 
     path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or default_dir()
     jax.config.update("jax_compilation_cache_dir", path)
-    # Only programs that took a while: caching every small jit would cost more than it saves.
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    # Only programs that took a while: caching every small jit would cost more than it saves. JAX's
+    # own variable for it, where set, stands (the tests cache everything: their commands recur).
+    jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                      float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", 1.0)))
     return path

@@ -19,6 +19,9 @@ os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="rmjax-jax-cache-")
     atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+# Every program, not only those over JAX's 1 s default: the CLI subprocesses the train, prefs and
+# report tests start each compile the same small programs again (test_train: 203 s -> 172 s here).
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import pytest  # noqa: E402
 
@@ -39,7 +42,8 @@ def bridge_debug_dir() -> str:
 # fixtures built once), except the modules that compile MJX physics, which share one unit and so one
 # worker process, where `make_env` and `Env.jit` keep the compiled reset and step (the step is about a
 # minute of compiling on a CPU, paid twice when two workers compile the same program at once).
-MJX_MODULES = ("test_sim_env", "test_sim_oracle", "test_sim_expert", "test_sim_export", "test_sim_render")
+MJX_MODULES = ("test_sim_env", "test_sim_oracle", "test_sim_expert", "test_sim_export", "test_sim_render",
+               "test_closed_loop")
 # Likewise the modules that run PyTorch and transformers: importing them takes ~12 s a process here.
 TORCH_MODULES = ("test_convert_llava", "test_bench_peers")
 # Units are handed out in collection order as workers free up; the longest first keeps the two

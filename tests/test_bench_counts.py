@@ -387,14 +387,14 @@ def test_train_packs_are_checked_before_anything_runs(tmp_path, capsys):
     assert " --train-pack 4 --train-pack 8" in " ".join(command)
 
 
-def test_a_packed_training_step_is_timed_beside_and_held_to_the_unpacked_one(monkeypatch):
+def test_a_training_step_at_another_pack_is_timed_beside_and_held_to_the_default_one(monkeypatch):
     """`--train-pack P`: the grouped step with the fused attention packing P candidate rows a query
     sequence under the gradient (`bench_train.training_pack`) runs the attention at that pack,
-    forward and backward, from the same weights as the row's step (pack 1), and its losses at
-    those weights and after one update equal the row's (fp32 here, so to rounding), and its
-    verdict names both; a pack above K runs as K and says so; the pack goes back to 1 after. The
-    row's own figures are handed out before the first variant is built, then once after each, so
-    that a job killed in a variant keeps them."""
+    forward and backward, from the same weights as the row's step (at `decoder.TRAIN_PACK`, 8), and
+    its losses at those weights and after one update equal the row's (fp32 here, so to rounding),
+    and its verdict names both; a pack above K runs as K and says so; the pack goes back to the
+    default after. The row's own figures are handed out before the first variant is built, then
+    once after each, so that a job killed in a variant keeps them."""
     from experiments import bench_suite, bench_train
     from rmjax.models import decoder
     from rmjax.models.verifier import verifier_preset
@@ -404,15 +404,17 @@ def test_a_packed_training_step_is_timed_beside_and_held_to_the_unpacked_one(mon
     batch = bench_train.inputs(cfg, sz["groups"], sz["k"])
     packs, real = [], decoder._shared_packed
     monkeypatch.setattr(decoder, "_shared_packed", lambda *a: packs.append(a[-1] if len(a) == 8 else 1) or real(*a))
+    monkeypatch.setattr(decoder, "pack_size", lambda *a: 2)  # marks the forward-only calls (a loss alone)
     updates = []
     out = bench_suite._train_row(cfg, "grouped", batch, sz, attribute=False, profile=False, gemm_dtype=None,
-                                 prefix=0, suffix=0, packs=[4, 16],
+                                 prefix=0, suffix=0, packs=[1, 16],
                                  on_update=lambda done: updates.append(copy.deepcopy(done)))
-    assert decoder.TRAIN_PACK == 1 and set(packs) == {1, 4, sz["k"]}  # the row's step at 1, the variants' at 4, K
+    # The row's step at TRAIN_PACK (8, here K: the whole group), then the variants' at 1 and at K
+    assert decoder.TRAIN_PACK == 8 == sz["k"] and [p for p in packs if p != 2] == [8, 1, 8], packs
     assert [len(u.get("packs", [])) for u in updates] == [0, 1, 2] and updates[-1] == out
     assert updates[0]["step_s"] == out["step_s"] and updates[0]["losses"] == out["losses"]
     packed, capped = out["packs"]
-    assert packed["pack"] == 4 and packed["default"] == 1 and packed["passed"]
+    assert packed["pack"] == 1 and packed["default"] == 8 and packed["passed"]
     assert packed["first_rel"] <= 1e-5 and packed["update_rel"] <= 1e-4, packed
     assert (capped["pack"], capped["asked"]) == (sz["k"], 16) and capped["passed"]  # a pack above K runs as K
     note = bench_suite.variant_verdict(packed)

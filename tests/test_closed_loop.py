@@ -186,7 +186,9 @@ def test_run_task_steps_every_selector_from_the_same_starts_and_counts_the_last_
     from sim_mjx.env import make_env
     from sim_mjx.tasks import TASK_NAMES
 
-    task, envs, seed, horizon = "put_carrot_on_plate", 3, 5, 3
+    # The MJX tests' task and batch: this module runs in their worker (tests/conftest.py), so the
+    # reference rollout's reset and step are the programs they compiled already.
+    task, envs, seed, horizon = "put_carrot_on_plate", 4, 5, 3
     env = make_env(task)
 
     def act(image, state):  # [B, H, W, 3] uint8, [B, 7] -> [B, 7]: depends on both inputs

@@ -195,11 +195,12 @@ def test_joint_prefix_and_rows_pass_equals_prefill_then_extend(attention, remat)
     y_pos = jnp.broadcast_to(mask.sum(1)[:, None, None] + jnp.arange(length), (g, c, length))
     w = jnp.asarray(rng.normal(size=y.shape), jnp.float32)
 
-    def loss(fn):
-        return nnx.jit(nnx.value_and_grad(lambda m, x, y: jnp.sum(fn(m, x, y) * w), argnums=(0, 1, 2)))
+    def loss(fn):  # the weights w an argument: the joint pass's program serves both checks below
+        return nnx.jit(nnx.value_and_grad(lambda m, x, y, w: jnp.sum(fn(m, x, y) * w), argnums=(0, 1, 2)))
 
-    got = loss(lambda m, x, y: m.prefill_extend(x, positions, mask, y, y_pos))(dec, x, y)
-    want = loss(lambda m, x, y: m.extend(y, y_pos, m.prefill(x, positions, mask), mask))(dec, x, y)
+    joint = loss(lambda m, x, y: m.prefill_extend(x, positions, mask, y, y_pos))
+    got = joint(dec, x, y, w)
+    want = loss(lambda m, x, y: m.extend(y, y_pos, m.prefill(x, positions, mask), mask))(dec, x, y, w)
     assert abs(float(got[0]) - float(want[0])) <= 1e-5 * abs(float(want[0]))
     leaves = lambda grads: jax.tree.leaves(grads)  # noqa: E731  (model state, x, y)
     assert len(leaves(got[1])) == len(leaves(want[1])) > 3
@@ -209,8 +210,8 @@ def test_joint_prefix_and_rows_pass_equals_prefill_then_extend(attention, remat)
     # `final`: each row's final token alone, its last layer run on that token only; a loss weighting
     # the final tokens alone has the same value and gradients through the full pass.
     w = w.at[:, :, :-1].set(0)
-    got = loss(lambda m, x, y: m.prefill_extend(x, positions, mask, y, y_pos, final=True)[:, :, None])(dec, x, y)
-    want = loss(lambda m, x, y: m.prefill_extend(x, positions, mask, y, y_pos))(dec, x, y)
+    got = loss(lambda m, x, y: m.prefill_extend(x, positions, mask, y, y_pos, final=True)[:, :, None])(dec, x, y, w)
+    want = joint(dec, x, y, w)
     assert abs(float(got[0]) - float(want[0])) <= 1e-5 * abs(float(want[0]))
     for a, b in zip(leaves(got[1]), leaves(want[1])):
         assert _rel(a, b) <= 1e-5 if np.any(np.asarray(b)) else not np.any(np.asarray(a))
@@ -253,9 +254,9 @@ def test_packed_shared_attention_equals_einsum_at_every_pack():
 
 def test_fused_attention_packs_rows_for_scoring_and_not_under_a_gradient(monkeypatch):
     """Where no gradient is taken (scoring) the fused attention packs as many rows as `pack_size`
-    picks, so no key tensor holds a copy of the prefix per row; under a gradient it runs unpacked
-    (pack 1, `TRAIN_PACK`), or at another `TRAIN_PACK`, forward and backward, and the gradient is
-    still einsum's. `pack_size` by hand, in
+    picks, so no key tensor holds a copy of the prefix per row; under a gradient it packs
+    `TRAIN_PACK` rows (8, at most C), or another `TRAIN_PACK` (1: unpacked), forward and backward,
+    and the gradient is still einsum's. `pack_size` by hand, in
     bytes per group (C/p (pL + T) (4 kv hd 2 + pL H (2 + 4 hd / 300))): at the llava-7b scoring
     shape, 16 candidates, L 33, T 636, 32 heads of 128: p = 16 costs 1,164 x 95,396 = 111 M
     against 16 x 669 x 36,682 = 393 M for p = 1; with a long suffix over a short prefix (C 4, L 64,
@@ -282,12 +283,13 @@ def test_fused_attention_packs_rows_for_scoring_and_not_under_a_gradient(monkeyp
     grad = lambda impl: jax.grad(lambda q, sk: jnp.sum(decoder.attention(  # noqa: E731
         q, k, v, causal, (sk, *shared[1:]), impl) * weight), argnums=(0, 1))(q, shared[0])
     got, want = grad("xla"), grad("einsum")
-    assert packs == [1]
+    assert decoder.TRAIN_PACK == 8 and packs == [c]  # C = 8: the whole group one sequence
     assert all(_rel(a, b) <= 1e-5 for a, b in zip(got, want))
-    # A training pack other than 1 (what `bench_suite --train-pack` times): the same gradient.
+    # Another training pack (what `bench_suite --train-pack` times), here unpacked: the same gradient.
+    # (`test_packed_shared_attention_equals_einsum_at_every_pack` holds every pack's gradient.)
     packs.clear()
-    monkeypatch.setattr(decoder, "TRAIN_PACK", 4)
-    assert all(_rel(a, b) <= 1e-5 for a, b in zip(grad("xla"), want)) and packs == [4]
+    monkeypatch.setattr(decoder, "TRAIN_PACK", 1)
+    assert all(_rel(a, b) <= 1e-5 for a, b in zip(grad("xla"), want)) and packs == [1]
 
 
 def _softmax_attention(q, k, v, mask, shared):

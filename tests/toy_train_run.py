@@ -4,6 +4,7 @@
 """
 
 import argparse
+import faulthandler
 import json
 import os
 import sys
@@ -31,6 +32,9 @@ _scale_grad.defvjp(lambda x, scale: (x, scale), lambda scale, g: (g * scale, sca
 
 
 def main():
+    # A crash prints every thread's stack to stderr (session 34 saw one exit with SIGSEGV after its
+    # run had printed its result, once in hundreds, stderr empty).
+    faulthandler.enable()
     p = argparse.ArgumentParser()
     p.add_argument("prefs")
     p.add_argument("run")

@@ -350,10 +350,11 @@ def pack_choices(c: int) -> list[int]:
 # prefix fewer times and makes fewer, longer query sequences (an H100 ran cuDNN's forward at
 # llava-7b's scoring shapes in 19.2 ms unpacked, 10.4-11.5 ms at packs 2-16), but cuDNN's backward
 # also writes the gradient of the larger bias. On an H100 (`bench_suite --train-pack`, through
-# `bench_train.training_pack`; BENCHMARKS.md, session 33) the `1b` grouped step took 83.19 ms at
-# pack 1, 132.45 ms at 2, 78.87 ms at 4 and 77.92 ms at 8: not monotonic, so no pack is carried to
-# shapes it was not timed at. 1 until the llava-7b + LoRA step has been timed at 8 beside 1.
-TRAIN_PACK = 1
+# `bench_train.training_pack`; BENCHMARKS.md, sessions 33 and 34) the `1b` grouped step took
+# 83.19 ms at pack 1, 132.45 ms at 2, 78.87 ms at 4 and 77.92 ms at 8; the llava-7b + LoRA step
+# 541.89 ms at 1, 504.25 ms at 4 and 496.31 ms at 8. Not monotonic (pack 2), so the pack is the one
+# timed fastest at both shapes, not a rule; K below 8 packs the whole group.
+TRAIN_PACK = 8
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6))
