@@ -863,7 +863,8 @@ def rows_train(jobs_out, peak) -> list[dict]:
         comps = r["groups"] * r["k"] * (r["k"] - 1) // 2 if r["mode"] == "grouped" else r["groups"] * r["k"] // 2
         fmt = lambda s, c=comps: f"{_rate(c / s)} comparisons/s"  # noqa: E731
         name = f"{r['preset']}" + (f" + LoRA r={r['lora_rank']}" if r["lora_rank"] else " full FT")
-        peer_job = jobs_out.get(f"peer_train_{r['preset']}_r{r['lora_rank']}", {}).get("result") or {}
+        peer_entry = jobs_out.get(f"peer_train_{r['preset']}_r{r['lora_rank']}", {})
+        peer_job = peer_entry.get("result") or {}
         # The peer is per-pair: it does the comparisons of the per-pair batch (G*K/2 per step);
         # compared per comparison, so its time is scaled to this row's comparisons.
         peer_cps = peer_job.get("comparisons_per_s")
@@ -929,6 +930,8 @@ def rows_train(jobs_out, peak) -> list[dict]:
                      + ("within 1e-2" if rel <= 1e-2 else "**FAILED** (over 1e-2)"))
         if r["mode"] == "per-pair" and grouped and grouped.get("comparisons_per_s") and r.get("comparisons_per_s"):
             note += f"; grouped / per-pair = {grouped['comparisons_per_s'] / r['comparisons_per_s']:.1f}x"
+        if peer_cps and peer_entry.get("note"):  # a peer kept from an earlier call says which
+            note += f"; the peer: {peer_entry['note']}"
         out.append(_row(path, f"train step {name}, {r['mode']}, G={r['groups']} K={r['k']}"
                         + (", remat" if cfg.remat else "") + (f", {cfg.attention} attention" if cfg.attention != "einsum" else ""),
                         fmt(step) if step else r.get("error", "missing"), step, fl, fmt,

@@ -47,12 +47,14 @@ MJX_MODULES = ("test_sim_env", "test_sim_oracle", "test_sim_expert", "test_sim_e
 # Likewise the modules that run PyTorch and transformers: importing them takes ~12 s a process here.
 TORCH_MODULES = ("test_convert_llava", "test_bench_peers")
 # Units are handed out in collection order as workers free up; the longest first keeps the two
-# workers finishing together (longest-processing-time order, by --durations of a clean clone on this
-# 2-core machine, 2026-12-18: mjx ~250 s, test_bench_counts 165, torch 130, test_verifier_model 125,
-# test_policy_train 70, test_verifier_report 70, ...). test_train is ~250 s with the Bridge set
-# beside the checkout and ~12 s without (CI), so it goes early either way.
-LONGEST_FIRST = ("mjx", "test_train", "test_bench_counts", "torch", "test_verifier_model", "test_policy_train",
-                 "test_verifier_report", "test_preferences", "test_cpu_linalg", "test_data_scaling")
+# workers finishing together (longest-processing-time order, by the summed test times of a `make test`
+# with ../shared beside the checkout on this 2-core machine, 2026-12-24, after session 34's cuts:
+# mjx with test_closed_loop ~185 s, test_bench_counts ~200, test_train ~175 (~12 s without the Bridge
+# set, as in a clone without ../shared), test_verifier_model ~150, test_preferences ~110, torch 60,
+# test_policy_train 50, test_bench_latency 50, test_verifier_report 50, ...).
+LONGEST_FIRST = ("test_bench_counts", "mjx", "test_train", "test_verifier_model", "test_preferences", "torch",
+                 "test_policy_train", "test_bench_latency", "test_verifier_report", "test_cpu_linalg",
+                 "test_data_scaling")
 
 
 def _module(item) -> str:

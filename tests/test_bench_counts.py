@@ -667,6 +667,10 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
     assert 'compiled with {"xla_gpu_no_such_flag": 1}: **FAILED**: ' in table()
     grouped["step_s"] = grouped["grad_s"] - 1e-3
     assert "the whole step 1.00 ms faster than that (no update time" in table() and "update -" not in table()
+    # A peer kept from an earlier call (its own job skipped for time in this one) says so in the row.
+    kept = {"train_lora": {"result": {"rows": rows}},
+            "peer_train_tiny_r8": {"result": {"comparisons_per_s": 10.0}, "note": "measured in call A"}}
+    assert "; the peer: measured in call A" in bench_suite.rows_train(kept, bench_suite.PEAKS["h100"])[0]["note"]
 
 
 def test_suite_budget_keeps_time_for_the_jobs_to_come_and_a_new_machine_keeps_the_old_table(tmp_path, monkeypatch):

@@ -15,7 +15,7 @@ def test_score_call_in_bf16_checks_against_fp32_and_full_sequences(tmp_path, mon
 
     out = tmp_path / "score.json"
     rc = bench_latency.main(["--verifier-preset", "tiny", "--policy-preset", "tiny", "--parts", "verifier",
-                             "--batches", "4,8", "--repeats", "1", "--llama-lengths", "--dtype", "bfloat16",
+                             "--batches", "4,8", "--num-candidates", "8", "--repeats", "1", "--llama-lengths", "--dtype", "bfloat16",
                              "--attention", "einsum", "--fused-floor", "--previous-layouts", "--out", str(out),
                              "--xla-variant", '{"xla_gpu_dot_merger_threshold_mb": 0}',
                              "--xla-variant", '{"xla_gpu_no_such_flag": 1}'])
@@ -24,21 +24,22 @@ def test_score_call_in_bf16_checks_against_fp32_and_full_sequences(tmp_path, mon
     # The joint pass under other XLA options: one this XLA takes (the same rewards), one it refuses
     # (recorded at each batch, not a failed check).
     taken, refused = (r["xla_variants"][k] for k in ('{"xla_gpu_dot_merger_threshold_mb": 0}', '{"xla_gpu_no_such_flag": 1}'))
-    assert sorted(taken) == ["16", "8"] and all(t["passed"] and t["median_ms"] > 0 for t in taken.values())
+    # Side timings at the candidate count and the largest batch, here both 8 (one compile each).
+    assert sorted(taken) == ["8"] and all(t["passed"] and t["median_ms"] > 0 for t in taken.values())
     assert all("No such compile option" in t["error"] for t in refused.values()) and r["check"]["xla_variants_passed"]
-    lines = bench_latency.variant_lines(r, 16)
+    lines = bench_latency.variant_lines(r, 8)
     assert len(lines) == 2 and "relative" in lines[0] and "refused or failed" in lines[1]
     assert [c["dtype"] for c in r["check"]["runs"]] == ["float32", "bfloat16"]
     assert r["check"]["bfloat16_vs_float32"]["max_abs_diff"] > 0  # the bf16 run really was bf16
     assert [row["batch"] for row in r["rows"] if row.get("part") == "verifier"] == [4, 8]
     assert all(row["actions_per_s"] > 0 for row in r["rows"])
     for key in ("two_pass", "every_token"):  # the layouts before the joint pass and its final-token last layer
-        assert sorted(r[key]) == ["16", "8"] and all(t["passed"] and t["median_ms"] > 0 for t in r[key].values())
-    # The measured floor at the same batches: more rows, more of the same products (no trace on a CPU).
-    assert sorted(r["gemm"]) == ["16", "8"] and r["profile"] == {}
-    assert r["gemm"]["16"]["flops"] > r["gemm"]["8"]["flops"] > 0 and all(g["seconds"] > 0 for g in r["gemm"].values())
+        assert sorted(r[key]) == ["8"] and all(t["passed"] and t["median_ms"] > 0 for t in r[key].values())
+    # The measured floor at the same batch (no trace on a CPU): the products of 8 candidates' rows.
+    assert sorted(r["gemm"]) == ["8"] and r["profile"] == {}
+    assert r["gemm"]["8"]["flops"] > 0 and all(g["seconds"] > 0 and g["repeats"] == 1 for g in r["gemm"].values())
     assert all(g["fused"]["flops"] == g["flops"] for g in r["gemm"].values())  # the same work as fewer products
-    assert any(line.startswith("batch 16: its Linear matmuls alone take") for line in bench_latency.floor_lines(r))
+    assert any(line.startswith("batch 8: its Linear matmuls alone take") for line in bench_latency.floor_lines(r))
     right, every = Verifier.score_cached, Verifier.score_every_token
     monkeypatch.setattr(Verifier, "score_cached", lambda self, *a: right(self, *a) * 1.1)  # planted bugs
     monkeypatch.setattr(Verifier, "score_every_token", lambda self, *a: every(self, *a) + 0.5)
