@@ -252,7 +252,7 @@ def test_packed_shared_attention_equals_einsum_at_every_pack():
             assert _rel(a, b) <= 1e-5, (c, pack, pad_to, per_head)
 
 
-def test_fused_attention_packs_rows_for_scoring_and_not_under_a_gradient(monkeypatch):
+def test_fused_attention_packs_rows_as_pack_size_picks_for_scoring_and_as_train_pack_says_under_a_gradient(monkeypatch):
     """Where no gradient is taken (scoring) the fused attention packs as many rows as `pack_size`
     picks, so no key tensor holds a copy of the prefix per row; under a gradient it packs
     `TRAIN_PACK` rows (8, at most C), or another `TRAIN_PACK` (1: unpacked), forward and backward,
