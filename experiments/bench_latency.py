@@ -818,15 +818,14 @@ def main(argv=None) -> int:
             save()
 
         # The measured floor (the rate this card reaches on scoring's own matmul shapes), and where
-        # the rest of the call's time goes. Three chained repeats on a GPU (a 7B call's products are
-        # large); one on a CPU, whose products take far longer than a call's launch, which the chain hides.
+        # the rest of the call's time goes. Three chained repeats: a 7B call's products are large.
         v = result["verifier"]
         floors, traces = result["gemm"], result["profile"] = {}, {}
         for b in side_batches:
             def floor(fused):  # fused: the candidate speed-up of concatenated q|k|v and gate|up kernels
                 shapes = bench_train.step_gemms(v_cfg, v_abstract, 1, b, v["prefix_tokens"],
                                                 7 + v["suffix_text_tokens"], "grouped", train=False, fused=fused)
-                return bench_train.time_gemms(shapes, DTYPES[dtype], repeats=3 if device.platform == "gpu" else 1)
+                return bench_train.time_gemms(shapes, DTYPES[dtype], repeats=3)
 
             floors[str(b)] = {**floor(False), **({"fused": floor(True)} if args.fused_floor else {})}
             if device.platform == "gpu":

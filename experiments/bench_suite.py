@@ -139,12 +139,12 @@ def _sizes(quick: bool) -> dict:
     if quick:
         return {"verifier": "tiny", "policy": "tiny", "score_batches": "16,128", "repeats": 3,
                 "train": {"preset": "tiny", "lora_rank": 0}, "train_lora": {"preset": "tiny", "lora_rank": 8},
-                "groups": 2, "k": 8, "steps": 2, "gemm_chain": 1, "sim_batches": [16], "sim_seconds": 1.0, "cpu_envs": 4,
+                "groups": 2, "k": 8, "steps": 2, "sim_batches": [16], "sim_seconds": 1.0, "cpu_envs": 4,
                 "tuples": 20, "samples": 256, "chunk": 128, "sweep_batch": 10, "bootstrap": 100,
                 "prefs_n": 16, "prefs_k": 8, "prefs_batch": 16, "prefs_iters": 3, "latency_batches": "1,16"}
     return {"verifier": "llava-7b", "policy": "small", "score_batches": "16,128", "repeats": 10,
             "train": {"preset": "1b", "lora_rank": 0}, "train_lora": {"preset": "llava-7b", "lora_rank": 512},
-            "groups": 8, "k": 8, "steps": 3, "gemm_chain": 5, "sim_batches": [4096, 16384], "sim_seconds": 3.0, "cpu_envs": 16,
+            "groups": 8, "k": 8, "steps": 3, "sim_batches": [4096, 16384], "sim_seconds": 3.0, "cpu_envs": 16,
             "tuples": 1000, "samples": 10000, "chunk": 1000, "sweep_batch": 50, "bootstrap": 1000,
             "prefs_n": 64, "prefs_k": 8, "prefs_batch": 1024, "prefs_iters": 10,
             "latency_batches": "1,2,4,8,16,32,64,128"}
@@ -378,12 +378,10 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
         # Where the step's time goes: loss alone, loss + gradients (the rest is the update), and
         # the step's Linear matmuls timed alone at their shapes.
         out.update(bench_train.time_parts(parts, state, batch, sz["steps"]))
-        out["gemm"] = bench_train.time_gemms(bench_train.step_gemms(cfg, model, g, k, prefix, suffix, mode), gemm_dtype,
-                                             sz["gemm_chain"])
+        out["gemm"] = bench_train.time_gemms(bench_train.step_gemms(cfg, model, g, k, prefix, suffix, mode), gemm_dtype)
         if mode == "grouped":  # the prefill-then-extend products the model ran before its joint pass
             out["gemm_separate"] = bench_train.time_gemms(
-                bench_train.step_gemms(cfg, model, g, k, prefix, suffix, mode, separate=True), gemm_dtype,
-                sz["gemm_chain"])
+                bench_train.step_gemms(cfg, model, g, k, prefix, suffix, mode, separate=True), gemm_dtype)
     if mode == "grouped" and cfg.attention != "einsum":
         # Same weights (same seed), the einsum attention: the loss must agree to bf16 rounding.
         ref = bench_train.make_step(dataclasses.replace(cfg, attention="einsum"), mode, parts=True)

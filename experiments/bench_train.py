@@ -312,7 +312,12 @@ def time_gemms(shapes: dict, dtype=jnp.bfloat16, repeats: int = 5) -> dict:
     of 3 calls of each): a call costs the host 40-90 us, longer than a small product takes an H100
     (a 768x1576x768 product timed call by call came out at 20 TFLOP/s there, 2026-12-22), and the
     step launches its products from one program. What stays in is the chain's one-element update
-    per product (a small kernel: the floor errs slow, by about a microsecond a product)."""
+    per product (a small kernel: the floor errs slow, by about a microsecond a product). On a CPU
+    `repeats` is 1: its products take far longer than a call's launch, and the longer chains only
+    cost compile time (0.42 s a shape at 5, 0.026 s at 1: tiny fp32 shapes on the 2-core dev
+    machine, 2026-12-24). The result's "repeats" is the one used."""
+    if jax.default_backend() == "cpu":
+        repeats = 1
     mm = jax.jit(chained_matmuls, static_argnums=2)
 
     def fastest(a, b, n):
