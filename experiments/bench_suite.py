@@ -360,7 +360,8 @@ def worker_train(args, sz, emit) -> dict:
 def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gemm_dtype, prefix: int,
                suffix: int, hlo_path: str | None = None, previous: bool = False,
                variants: list[dict] = (), packs: list[int] = (), on_update=None) -> dict:
-    """One train row's measurements: the step's time (and, with `attribute`, its parts and its
+    """One train row's measurements: the step's time (grouped: also `bench_train.steady_state`'s
+    split of it; and, with `attribute`, its parts and its
     Linear matmuls timed alone; with `profile`, a device trace of 3 more steps, the step's optimized
     HLO kept gzipped at `hlo_path`; with `previous`, the grouped einsum step as compiled before
     session 31, for each of `variants` (XLA options) the grouped step compiled with them, and for a
@@ -392,8 +393,13 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
     traced = {}
     after = (lambda one, compiled: traced.update(device_profile(one, hlo_text=compiled.as_text(), hlo_path=hlo_path))
              ) if profile else None
-    losses = []
-    dt, flops, loss, compile_s = bench_train.time_step(step, state, batch, sz["steps"], after=after, losses=losses)
+    # The grouped step's time split into a long run's step and a cost paid once a timed run: 2 *
+    # steps more of it, a second or two (the per-pair 7B step's 6 would be 20 s of a call).
+    losses, timing = [], ({} if mode == "grouped" else None)
+    dt, flops, loss, compile_s = bench_train.time_step(step, state, batch, sz["steps"], after=after, losses=losses,
+                                                       timing=timing)
+    if timing:
+        out["timing"] = timing
     if traced:
         out["profile"] = traced
     comps = g * k * (k - 1) // 2 if mode == "grouped" else g * k // 2
@@ -455,6 +461,13 @@ def _step_variant(cfg, mode: str, batch, sz, losses: list[float], *, options: di
     rel = [abs(a - b) / abs(b) for a, b in zip(got, losses)]
     return {"step_s": dt, "losses": got, "loss": got[-1], "first_rel": rel[0], "update_rel": rel[1],
             "loss_rel": rel[-1], "passed": rel[0] <= LOSS_TOLERANCE and rel[1] <= LOSS_TOLERANCE}
+
+
+def steady_state_line(t: dict) -> str:
+    """`bench_train.steady_state`'s split, as a train row's note gives it."""
+    return (f"{t['longer_steps']} more steps in {_seconds(t['longer_s'])} against {t['steps']} in "
+            f"{_seconds(t['first_s'])}: a step alone {_seconds(t['step_s'])} and {_seconds(t['fixed_s'])} "
+            f"once a run; the host enqueues a step in {_seconds(t['enqueue_s'])}")
 
 
 def variant_verdict(v: dict) -> str:
@@ -876,6 +889,8 @@ def rows_train(jobs_out, peak) -> list[dict]:
         note += f"MFU {100 * mfu:.1f}%" if mfu is not None else "MFU n/a"
         if r.get("compile_s") is not None:
             note += f"; the step traced and compiled in {_seconds(r['compile_s'])}"
+        if r.get("timing"):
+            note += "; " + steady_state_line(r["timing"])
         if r.get("gemm") and step:
             # The measured floor: the step's Linear matmuls alone, at the rate this card reaches on
             # their shapes (attention, norms, the update and everything else come on top of it).

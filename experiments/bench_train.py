@@ -138,14 +138,16 @@ def training_pack(pack: int):
     return _decoder_with("TRAIN_PACK", pack)
 
 
-def time_step(step, state, args, steps: int, after: Callable | None = None, losses: list | None = None):
+def time_step(step, state, args, steps: int, after: Callable | None = None, losses: list | None = None,
+              timing: dict | None = None):
     """(seconds per step, XLA's FLOPs of the step, last loss, seconds to trace and compile it):
     compiled once, a warm-up, then the mean of `steps`; `losses`, if given, gets every step's loss
     (the warm-up's first: the loss at the initial weights, then after one update, ...). `after`,
     if given, is then called with a function that runs one more step and returns its loss (the
     step donates its state, so only this function can go on stepping it: a profile of the same
     compiled step, say) and with the compiled step (whose optimized HLO names the profile's
-    kernels)."""
+    kernels). `timing`, if given, gets `steady_state`'s split of the step's time, from `2 * steps`
+    more steps."""
     t0 = time.perf_counter()
     compiled = step.lower(state, *args).compile()  # called directly below: one compile, not two
     compile_s = time.perf_counter() - t0
@@ -155,14 +157,13 @@ def time_step(step, state, args, steps: int, after: Callable | None = None, loss
     state, loss = compiled(state, *args)  # warm-up
     jax.block_until_ready(loss)
     seen = [loss]
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        state, loss = compiled(state, *args)
-        seen.append(loss)  # kept on the device: read after the timing, no sync inside it
-    jax.block_until_ready(loss)
-    dt = (time.perf_counter() - t0) / steps
+    state, loss, _, first_s = _run_steps(compiled, state, args, steps, seen)
+    dt = first_s / steps
     if losses is not None:
         losses.extend(float(x) for x in seen)
+    if timing is not None:
+        state, _, enqueue_s, longer_s = _run_steps(compiled, state, args, 2 * steps, [])
+        timing.update(steady_state(steps, first_s, longer_s, enqueue_s))
     if after is not None:
         box = [state]
 
@@ -172,6 +173,31 @@ def time_step(step, state, args, steps: int, after: Callable | None = None, loss
 
         after(one, compiled)
     return dt, flops, float(loss), compile_s
+
+
+def _run_steps(compiled, state, args, n: int, seen: list):
+    """`n` steps dispatched back to back, synced once at the end: (state, last loss, seconds the
+    host took to enqueue them, seconds until the last was done). Each loss is appended to `seen`,
+    kept on the device: reading one inside the loop would sync it."""
+    t0 = time.perf_counter()
+    for _ in range(n):
+        state, loss = compiled(state, *args)
+        seen.append(loss)
+    enqueued = time.perf_counter() - t0
+    jax.block_until_ready(loss)
+    return state, loss, enqueued, time.perf_counter() - t0
+
+
+def steady_state(steps: int, first_s: float, longer_s: float, enqueue_s: float) -> dict:
+    """A run of `steps` steps took `first_s`, a run of `2 * steps` took `longer_s`: each is a fixed
+    cost paid once a run (the wait before the first kernel, the last step's drain) plus the steps,
+    so their difference is `steps` steps alone. The step a long training run sees is that slope; the
+    timed mean (`first_s / steps`) carries the fixed cost divided by `steps`. `enqueue_s`, the host's
+    time to dispatch the longer run, says whether the host keeps ahead of the device: a host that
+    enqueues a step in about the step's time is what sets the pace."""
+    step_s = (longer_s - first_s) / steps
+    return {"steps": steps, "first_s": first_s, "longer_steps": 2 * steps, "longer_s": longer_s,
+            "step_s": step_s, "fixed_s": first_s - steps * step_s, "enqueue_s": enqueue_s / (2 * steps)}
 
 
 def compile_step(step, state, args) -> dict:

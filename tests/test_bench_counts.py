@@ -423,6 +423,32 @@ def test_a_training_step_at_another_pack_is_timed_beside_and_held_to_the_default
     assert bench_suite.variant_verdict({"loss_rel": 0.079}) == "loss rel. diff 7.9e-02 **FAILED** (over 1e-2)"
 
 
+def test_the_step_a_long_run_sees_is_the_slope_of_two_timed_runs():
+    """`bench_train.steady_state`: runs of 3 and 6 steps that took 0.35 s and 0.65 s are 0.1 s a
+    step plus 0.05 s once a run (by hand), and a host that enqueued the 6 in 0.12 s took 0.02 s a
+    step. `time_step(timing=)` steps its donated state through the timed run and then the longer
+    one (the state counts its calls) and records both, without adding the longer run's losses to
+    `losses`, whose first entries the variants' checks read."""
+    import jax.numpy as jnp
+
+    from experiments import bench_suite
+
+    t = bench_train.steady_state(3, 0.35, 0.65, 0.12)
+    assert t["step_s"] == pytest.approx(0.1) and t["fixed_s"] == pytest.approx(0.05)
+    assert t["enqueue_s"] == pytest.approx(0.02) and (t["steps"], t["longer_steps"]) == (3, 6)
+    assert bench_suite.steady_state_line(t) == ("6 more steps in 650.00 ms against 3 in 350.00 ms: a step "
+                                                "alone 100.00 ms and 50.00 ms once a run; the host enqueues "
+                                                "a step in 20.00 ms")
+    step = jax.jit(lambda calls, x: (calls + 1, (calls + x).astype(jnp.float32)), donate_argnums=0)
+    losses, timing, after = [], {}, []
+    _, _, last, _ = bench_train.time_step(step, jnp.int32(0), (jnp.int32(0),), 3, losses=losses, timing=timing,
+                                          after=lambda one, compiled: after.append(float(one())))
+    assert losses == [0.0, 1.0, 2.0, 3.0] and last == 3.0  # the warm-up, 3 timed steps, whose last it returns
+    assert after == [10.0]  # 1 + 3 + 6 calls before it
+    assert (timing["steps"], timing["longer_steps"]) == (3, 6) and timing["longer_s"] > 0 < timing["first_s"]
+    assert timing["fixed_s"] == pytest.approx(timing["first_s"] - 3 * timing["step_s"])
+
+
 def test_compile_only_allocates_nothing_and_sizes_the_arguments(tmp_path):
     """`bench_train --compile-only`: the abstract step's argument bytes are the state's and the
     batch's, summed here from their shapes (an allocated state would give the same); the
@@ -662,6 +688,8 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
                                            bench_suite.PEAKS["h100"])[0]["note"]
     grouped["step_s"] = grouped["grad_s"] + 2e-3
     assert "+ update 2.00 ms" in table() and "device profile: the trace holds no device kernels" in table()
+    assert grouped["timing"]["longer_steps"] == 2 and "; 2 more steps in " in table()  # a long run's step
+    assert "timing" not in rows[1]
     assert "backward without its barrier (before session 31): " in table() and "(both within 1e-2)" in table()
     assert 'compiled with {"xla_gpu_dot_merger_threshold_mb": 0}: ' in table()
     assert 'compiled with {"xla_gpu_no_such_flag": 1}: **FAILED**: ' in table()
