@@ -467,7 +467,8 @@ def steady_state_line(t: dict) -> str:
     """`bench_train.steady_state`'s split, as a train row's note gives it."""
     return (f"{t['longer_steps']} more steps in {_seconds(t['longer_s'])} against {t['steps']} in "
             f"{_seconds(t['first_s'])}: a step alone {_seconds(t['step_s'])} and {_seconds(t['fixed_s'])} "
-            f"once a run; the host enqueues a step in {_seconds(t['enqueue_s'])}")
+            f"once a run; the host enqueues a step in {_seconds(t['enqueue_s'])}"
+            + (f", the first in {_seconds(t['first_call_s'])}" if "first_call_s" in t else ""))
 
 
 def variant_verdict(v: dict) -> str:

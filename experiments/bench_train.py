@@ -157,13 +157,13 @@ def time_step(step, state, args, steps: int, after: Callable | None = None, loss
     state, loss = compiled(state, *args)  # warm-up
     jax.block_until_ready(loss)
     seen = [loss]
-    state, loss, _, first_s = _run_steps(compiled, state, args, steps, seen)
+    state, loss, _, first_s, _ = _run_steps(compiled, state, args, steps, seen)
     dt = first_s / steps
     if losses is not None:
         losses.extend(float(x) for x in seen)
     if timing is not None:
-        state, _, enqueue_s, longer_s = _run_steps(compiled, state, args, 2 * steps, [])
-        timing.update(steady_state(steps, first_s, longer_s, enqueue_s))
+        state, _, enqueue_s, longer_s, first_call_s = _run_steps(compiled, state, args, 2 * steps, [])
+        timing.update(steady_state(steps, first_s, longer_s, enqueue_s), first_call_s=first_call_s)
     if after is not None:
         box = [state]
 
@@ -177,15 +177,18 @@ def time_step(step, state, args, steps: int, after: Callable | None = None, loss
 
 def _run_steps(compiled, state, args, n: int, seen: list):
     """`n` steps dispatched back to back, synced once at the end: (state, last loss, seconds the
-    host took to enqueue them, seconds until the last was done). Each loss is appended to `seen`,
-    kept on the device: reading one inside the loop would sync it."""
+    host took to enqueue them, seconds until the last was done, seconds the first call took to
+    return). Each loss is appended to `seen`, kept on the device: reading one inside the loop
+    would sync it."""
     t0 = time.perf_counter()
+    first = None
     for _ in range(n):
         state, loss = compiled(state, *args)
         seen.append(loss)
+        first = time.perf_counter() - t0 if first is None else first
     enqueued = time.perf_counter() - t0
     jax.block_until_ready(loss)
-    return state, loss, enqueued, time.perf_counter() - t0
+    return state, loss, enqueued, time.perf_counter() - t0, first
 
 
 def steady_state(steps: int, first_s: float, longer_s: float, enqueue_s: float) -> dict:
@@ -194,7 +197,8 @@ def steady_state(steps: int, first_s: float, longer_s: float, enqueue_s: float) 
     so their difference is `steps` steps alone. The step a long training run sees is that slope; the
     timed mean (`first_s / steps`) carries the fixed cost divided by `steps`. `enqueue_s`, the host's
     time to dispatch the longer run, says whether the host keeps ahead of the device: a host that
-    enqueues a step in about the step's time is what sets the pace."""
+    enqueues a step in about the step's time is what sets the pace. (`time_step` adds the first
+    call's own host time, `first_call_s`: what the device waits for before a run's first kernel.)"""
     step_s = (longer_s - first_s) / steps
     return {"steps": steps, "first_s": first_s, "longer_steps": 2 * steps, "longer_s": longer_s,
             "step_s": step_s, "fixed_s": first_s - steps * step_s, "enqueue_s": enqueue_s / (2 * steps)}

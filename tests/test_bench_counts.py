@@ -447,6 +447,7 @@ def test_the_step_a_long_run_sees_is_the_slope_of_two_timed_runs():
     assert after == [10.0]  # 1 + 3 + 6 calls before it
     assert (timing["steps"], timing["longer_steps"]) == (3, 6) and timing["longer_s"] > 0 < timing["first_s"]
     assert timing["fixed_s"] == pytest.approx(timing["first_s"] - 3 * timing["step_s"])
+    assert 0 < timing["first_call_s"] <= 6 * timing["enqueue_s"] and ", the first in " in bench_suite.steady_state_line(timing)
 
 
 def test_compile_only_allocates_nothing_and_sizes_the_arguments(tmp_path):
