@@ -805,7 +805,8 @@ def _rate(x: float) -> str:
 
 
 def _seconds(s: float) -> str:
-    return f"{s:,.1f} s" if s >= 1 else f"{1e3 * s:,.2f} ms" if s >= 1e-3 else f"{1e6 * s:,.1f} us"
+    # By size, not sign: a difference of two timings (`steady_state`'s fixed cost) can come out below 0.
+    return f"{s:,.1f} s" if abs(s) >= 1 else f"{1e3 * s:,.2f} ms" if abs(s) >= 1e-3 else f"{1e6 * s:,.1f} us"
 
 
 def _ratio(measured_s, floor) -> float | None:

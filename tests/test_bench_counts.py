@@ -439,6 +439,8 @@ def test_the_step_a_long_run_sees_is_the_slope_of_two_timed_runs():
     assert bench_suite.steady_state_line(t) == ("6 more steps in 650.00 ms against 3 in 350.00 ms: a step "
                                                 "alone 100.00 ms and 50.00 ms once a run; the host enqueues "
                                                 "a step in 20.00 ms")
+    noisy = bench_suite.steady_state_line(bench_train.steady_state(3, 0.30, 0.62, 0.12))  # the intercept below 0
+    assert "a step alone 106.67 ms and -20.00 ms once a run" in noisy
     step = jax.jit(lambda calls, x: (calls + 1, (calls + x).astype(jnp.float32)), donate_argnums=0)
     losses, timing, after = [], {}, []
     _, _, last, _ = bench_train.time_step(step, jnp.int32(0), (jnp.int32(0),), 3, losses=losses, timing=timing,
