@@ -12,7 +12,9 @@ kernels that XLA generated (its fusions, named after their HLO instruction) is n
 operation and the source line it came from (`hlo_sources`): a kernel's name alone
 ("input_pad_reduce_fusion") does not say which part of the step it is. XLA launches kernel by kernel while a profiler runs (no CUDA graphs), so the
 trace's span and idle time can exceed the timed step's: set the kernel times, not the idle time,
-against `step_s`. The einsum attention's products are matmuls here too.
+against `step_s`. The einsum attention's products are matmuls here too. The runtime's own events
+on the dispatching thread (PjRt's execute, its argument and output handling) are summed per call
+too (`host_summary`): the host's part of a step, which no kernel shows.
 
 The same HLO also gives the program's own byte floor (`hlo_traffic`): what each kernel reads and
 writes, by kind and by source, which the model's counted bytes miss (they count each tensor once,
@@ -285,9 +287,9 @@ def summarize(events: Iterable[tuple[str, float, float]], calls: int, wall_s: fl
     return out
 
 
-def device_events(path: str) -> list[tuple[str, float, float]]:
-    """(name, start ns, duration ns) of every kernel on a GPU plane's stream lines in an xplane file."""
-    data = jax.profiler.ProfileData.from_file(path)
+def device_events(data) -> list[tuple[str, float, float]]:
+    """(name, start ns, duration ns) of every kernel on a GPU plane's stream lines of a trace
+    (`jax.profiler.ProfileData`)."""
     out = []
     for plane in data.planes:
         if not plane.name.startswith("/device:GPU"):
@@ -333,13 +335,46 @@ def _traced(run_one: Callable[[], object], calls: int, sources: dict[str, str] |
         files = glob.glob(os.path.join(folder, "**", "*.xplane.pb"), recursive=True)
         if not files:
             return {"error": f"jax.profiler.trace wrote no .xplane.pb under {folder}"}
-        return summarize(device_events(files[0]), calls, wall, sources=sources)
+        data = jax.profiler.ProfileData.from_file(files[0])
+        out = summarize(device_events(data), calls, wall, sources=sources)
+        out["host"] = host_summary(host_events(data), calls)
+        return out
+
+
+def host_events(data) -> list[tuple[str, float, float]]:
+    """(name, start ns, duration ns) of the runtime's events on the dispatching Python thread of a
+    trace (`jax.profiler.ProfileData`): what the host does per call before the device can run it
+    (PjRt's execute, preparing arguments, creating outputs, launching thunks). The Python tracer's
+    own function events ("$file.py:N name") are left out."""
+    out = []
+    for plane in data.planes:
+        if not plane.name.startswith("/host:"):
+            continue
+        for line in plane.lines:
+            if line.name.startswith("python"):
+                out.extend((e.name, float(e.start_ns), float(e.duration_ns)) for e in line.events
+                           if not e.name.startswith("$"))
+    return out
+
+
+def host_summary(events: Iterable[tuple[str, float, float]], calls: int, top: int = 8) -> dict:
+    """The `top` host events by time per call, each with its count per call. Events nest (an
+    execute holds its argument handling), so the times overlap and do not add up to a span."""
+    by_name: dict[str, list[float]] = {}
+    for name, _, dur in events:
+        acc = by_name.setdefault(name, [0, 0.0])
+        acc[0], acc[1] = acc[0] + 1, acc[1] + dur
+    ranked = sorted(by_name.items(), key=lambda kv: -kv[1][1])[:top]
+    return {"top": [{"event": name[:160], "s": t / 1e9 / calls, "count": n / calls} for name, (n, t) in ranked]}
 
 
 def lines(profile: dict, what: str = "the step") -> list[str]:
     """The profile of one call of `what` as note lines for bench.md."""
+    host = ([f"host events of {what} per call (nested, so they overlap): "
+             + "; ".join(f"{t['event'][:70]} {t['s'] * 1e3:.2f} ms x{t['count']:g}" for t in profile["host"]["top"])]
+            if profile.get("host", {}).get("top") else [])
     if "error" in profile:
-        return [f"device profile: {profile['error']}"]
+        return [f"device profile: {profile['error']}"] + host
     cats = ", ".join(f"{k} {v * 1e3:.2f} ms" for k, v in profile["by_category_s"].items())
     tops = "; ".join(f"{t['kernel'][:60]} ({t['category']}"
                      + (f", {_short(t['source'])}" if "source" in t else "") + f") {t['s'] * 1e3:.2f} ms x{t['count']:g}"
@@ -354,7 +389,7 @@ def lines(profile: dict, what: str = "the step") -> list[str]:
     if profile.get("by_source"):
         out.append(f"device profile of {what}, generated kernels by source: "
                    + "; ".join(f"{b['source'][:90]} {b['s'] * 1e3:.2f} ms x{b['kernels']:g}" for b in profile["by_source"][:8]))
-    return out
+    return out + host
 
 
 # Where XLA roots the fused optimizer update of a train step: optax's `apply_updates`

@@ -941,6 +941,26 @@ def test_cudnn_is_a_side_figure_after_the_rows_unless_the_rows_use_it(monkeypatc
         assert order == want and "cudnn" in rows[0]["attention_alone"]
 
 
+def test_a_trace_names_the_hosts_work_per_call():
+    """`device_profile` also sums the runtime's events on the dispatching thread per call: on a
+    CPU, where the trace has no device kernels, PjRt's execute of the program is there, once a
+    call, and the Python tracer's own function events are not; the note prints them."""
+    import jax.numpy as jnp
+
+    from experiments.bench_profile import device_profile, lines
+
+    f = jax.jit(lambda x: (x @ x).sum())
+    x = jnp.ones((64, 64))
+    f(x).block_until_ready()
+    got = device_profile(lambda: f(x), calls=3)
+    assert "no device kernels" in got["error"]
+    top = {t["event"]: t for t in got["host"]["top"]}
+    execute = [t for name, t in top.items() if "Execute" in name]
+    assert execute and all(t["count"] >= 1 and t["s"] > 0 for t in execute), top
+    assert not any(name.startswith("$") for name in top)
+    assert lines(got)[1].startswith("host events of the step per call (nested, so they overlap): ")
+
+
 def test_a_failing_trace_is_a_note_not_a_lost_row():
     """A profiler that raises (no CUPTI on the machine, say) gives an error entry, so the train row
     timed before it is kept."""
