@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import sys
 import time
@@ -324,6 +325,18 @@ def step_gemms(cfg, model, groups: int, k: int, prefix: int, suffix: int, mode: 
     return out
 
 
+@functools.cache
+def _normal_pool() -> np.ndarray:
+    return np.random.default_rng(0).standard_normal(1 << 20, dtype=np.float32)
+
+
+def random_operand(shape, dtype, which: int = 0) -> jax.Array:
+    """Standard-normal values of `shape` tiled from one host pool of 2**20, rotated by `which`
+    (operands of one product or call differ): no program compiled a shape, as `jax.random.normal`
+    does (0.1-0.4 s a shape on the 2-core dev machine), and tiled random values stay random."""
+    return jnp.asarray(np.resize(np.roll(_normal_pool(), 7919 * which), shape), dtype)
+
+
 def chained_matmuls(a, b, n: int):
     """`a @ b` (`a.dtype` out, fp32 accumulation) n times in one program, each product made to
     depend on the one before through one element of `a`, so that XLA can neither hoist nor merge
@@ -363,8 +376,7 @@ def time_gemms(shapes: dict, dtype=jnp.bfloat16, repeats: int = 5) -> dict:
     for (m, kk, n), count in sorted(shapes.items()):
         # Random operands: a Hopper multiplies constant data faster (fewer bits toggle), which
         # would make this floor, and the MFU it allows, look better than the model's own inputs.
-        ka, kb = jax.random.split(jax.random.key(0))
-        a, b = jax.random.normal(ka, (m, kk), dtype), jax.random.normal(kb, (kk, n), dtype)
+        a, b = random_operand((m, kk), dtype), random_operand((kk, n), dtype, 1)
         # A difference at or below 0 (timer noise on a product far faster than a call) is floored
         # at a tenth of a microsecond rather than reported as free.
         dt = max((fastest(a, b, 5 * repeats) - fastest(a, b, repeats)) / (4 * repeats), 1e-7)
@@ -430,11 +442,10 @@ def time_attention(cfg, calls: list[dict], impls, repeats: int = 10) -> dict:
         try:
             for call in calls:
                 g, c, length, t = call["g"], call["c"], call["length"], call["shared"]
-                keys = jax.random.split(jax.random.key(0), 6)
-                q = jax.random.normal(keys[0], (g, c, length, kv, r, hd), dtype)
-                kk, v = (jax.random.normal(x, (g, c, length, kv, hd), dtype) for x in keys[1:3])
-                sk, sv = (jax.random.normal(x, (g, max(t, 1), kv, hd), dtype) for x in keys[3:5])
-                w = jax.random.normal(keys[5], q.shape, jnp.float32)
+                q = random_operand((g, c, length, kv, r, hd), dtype)
+                kk, v = (random_operand((g, c, length, kv, hd), dtype, i) for i in (1, 2))
+                sk, sv = (random_operand((g, max(t, 1), kv, hd), dtype, i) for i in (3, 4))
+                w = random_operand(q.shape, jnp.float32, 5)
                 mask = jnp.tril(jnp.ones((length, length), bool))[None, None]
 
                 def loss(q, kk, v, sk, sv, impl=impl, t=t, mask=mask, w=w):
