@@ -386,10 +386,9 @@ def time_packing(v_cfg, prefix: int, suffix: int, candidates, impl: str, repeats
     mask = jnp.tril(jnp.ones((suffix, suffix), bool))[None, None]
     out = {}
     for c in candidates:
-        keys = jax.random.split(jax.random.key(c), 5)
-        q = jax.random.normal(keys[0], (1, c, suffix, kv, r, hd), dtype)
-        k, v = (jax.random.normal(x, (1, c, suffix, kv, hd), dtype) for x in keys[1:3])
-        sk, sv = (jax.random.normal(x, (1, prefix, kv, hd), dtype) for x in keys[3:5])
+        q = bench_train.random_operand((1, c, suffix, kv, r, hd), dtype)
+        k, v = (bench_train.random_operand((1, c, suffix, kv, hd), dtype, i) for i in (1, 2))
+        sk, sv = (bench_train.random_operand((1, prefix, kv, hd), dtype, i) for i in (3, 4))
         smask = jnp.ones((1, prefix), bool)
         ref = np.asarray(jax.jit(decoder.attention)(q, k, v, mask, (sk, sv, smask)), np.float32)
         picked = decoder.pack_size(c, suffix, prefix, kv, kv * r, hd, jnp.dtype(dtype).itemsize)

@@ -394,7 +394,7 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
     after = (lambda one, compiled: traced.update(device_profile(one, hlo_text=compiled.as_text(), hlo_path=hlo_path))
              ) if profile else None
     # The grouped step's time split into a long run's step and a cost paid once a timed run: 2 *
-    # steps more of it, a second or two (the per-pair 7B step's 6 would be 20 s of a call).
+    # steps more of it, 0.5 s for `1b` and 3 s for llava-7b (the per-pair 7B step's would be 20 s).
     losses, timing = [], ({} if mode == "grouped" else None)
     dt, flops, loss, compile_s = bench_train.time_step(step, state, batch, sz["steps"], after=after, losses=losses,
                                                        timing=timing)
@@ -467,8 +467,8 @@ def steady_state_line(t: dict) -> str:
     """`bench_train.steady_state`'s split, as a train row's note gives it."""
     return (f"{t['longer_steps']} more steps in {_seconds(t['longer_s'])} against {t['steps']} in "
             f"{_seconds(t['first_s'])}: a step alone {_seconds(t['step_s'])} and {_seconds(t['fixed_s'])} "
-            f"once a run; the host enqueues a step in {_seconds(t['enqueue_s'])}"
-            + (f", the first in {_seconds(t['first_call_s'])}" if "first_call_s" in t else ""))
+            f"once a run; the host enqueues a step in {_seconds(t['enqueue_s'])}, the first in "
+            f"{_seconds(t['first_call_s'])}")
 
 
 def variant_verdict(v: dict) -> str:

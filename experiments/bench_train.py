@@ -164,7 +164,7 @@ def time_step(step, state, args, steps: int, after: Callable | None = None, loss
         losses.extend(float(x) for x in seen)
     if timing is not None:
         state, _, enqueue_s, longer_s, first_call_s = _run_steps(compiled, state, args, 2 * steps, [])
-        timing.update(steady_state(steps, first_s, longer_s, enqueue_s), first_call_s=first_call_s)
+        timing.update(steady_state(steps, first_s, longer_s, enqueue_s, first_call_s))
     if after is not None:
         box = [state]
 
@@ -192,17 +192,18 @@ def _run_steps(compiled, state, args, n: int, seen: list):
     return state, loss, enqueued, time.perf_counter() - t0, first
 
 
-def steady_state(steps: int, first_s: float, longer_s: float, enqueue_s: float) -> dict:
+def steady_state(steps: int, first_s: float, longer_s: float, enqueue_s: float, first_call_s: float) -> dict:
     """A run of `steps` steps took `first_s`, a run of `2 * steps` took `longer_s`: each is a fixed
     cost paid once a run (the wait before the first kernel, the last step's drain) plus the steps,
     so their difference is `steps` steps alone. The step a long training run sees is that slope; the
     timed mean (`first_s / steps`) carries the fixed cost divided by `steps`. `enqueue_s`, the host's
     time to dispatch the longer run, says whether the host keeps ahead of the device: a host that
-    enqueues a step in about the step's time is what sets the pace. (`time_step` adds the first
-    call's own host time, `first_call_s`: what the device waits for before a run's first kernel.)"""
+    enqueues a step in about the step's time is what sets the pace. `first_call_s`, the host time
+    of that run's first call, is what the device waits for before a run's first kernel."""
     step_s = (longer_s - first_s) / steps
     return {"steps": steps, "first_s": first_s, "longer_steps": 2 * steps, "longer_s": longer_s,
-            "step_s": step_s, "fixed_s": first_s - steps * step_s, "enqueue_s": enqueue_s / (2 * steps)}
+            "step_s": step_s, "fixed_s": first_s - steps * step_s, "enqueue_s": enqueue_s / (2 * steps),
+            "first_call_s": first_call_s}
 
 
 def compile_step(step, state, args) -> dict:

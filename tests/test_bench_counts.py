@@ -433,13 +433,13 @@ def test_the_step_a_long_run_sees_is_the_slope_of_two_timed_runs():
 
     from experiments import bench_suite
 
-    t = bench_train.steady_state(3, 0.35, 0.65, 0.12)
+    t = bench_train.steady_state(3, 0.35, 0.65, 0.12, 0.03)
     assert t["step_s"] == pytest.approx(0.1) and t["fixed_s"] == pytest.approx(0.05)
     assert t["enqueue_s"] == pytest.approx(0.02) and (t["steps"], t["longer_steps"]) == (3, 6)
     assert bench_suite.steady_state_line(t) == ("6 more steps in 650.00 ms against 3 in 350.00 ms: a step "
                                                 "alone 100.00 ms and 50.00 ms once a run; the host enqueues "
-                                                "a step in 20.00 ms")
-    noisy = bench_suite.steady_state_line(bench_train.steady_state(3, 0.30, 0.62, 0.12))  # the intercept below 0
+                                                "a step in 20.00 ms, the first in 30.00 ms")
+    noisy = bench_suite.steady_state_line(bench_train.steady_state(3, 0.30, 0.62, 0.12, 0.03))  # the intercept below 0
     assert "a step alone 106.67 ms and -20.00 ms once a run" in noisy
     step = jax.jit(lambda calls, x: (calls + 1, (calls + x).astype(jnp.float32)), donate_argnums=0)
     losses, timing, after = [], {}, []
@@ -449,7 +449,7 @@ def test_the_step_a_long_run_sees_is_the_slope_of_two_timed_runs():
     assert after == [10.0]  # 1 + 3 + 6 calls before it
     assert (timing["steps"], timing["longer_steps"]) == (3, 6) and timing["longer_s"] > 0 < timing["first_s"]
     assert timing["fixed_s"] == pytest.approx(timing["first_s"] - 3 * timing["step_s"])
-    assert 0 < timing["first_call_s"] <= 6 * timing["enqueue_s"] and ", the first in " in bench_suite.steady_state_line(timing)
+    assert 0 < timing["first_call_s"] <= 6 * timing["enqueue_s"]
 
 
 def test_compile_only_allocates_nothing_and_sizes_the_arguments(tmp_path):
