@@ -468,7 +468,10 @@ def steady_state_line(t: dict) -> str:
     return (f"{t['longer_steps']} more steps in {_seconds(t['longer_s'])} against {t['steps']} in "
             f"{_seconds(t['first_s'])}: a step alone {_seconds(t['step_s'])} and {_seconds(t['fixed_s'])} "
             f"once a run; the host enqueues a step in {_seconds(t['enqueue_s'])}, the first in "
-            f"{_seconds(t['first_call_s'])}")
+            f"{_seconds(t['first_call_s'])}" + (
+                f"; as a training loop, reading each loss before the next step {_seconds(l['read_each_s'])} a "
+                f"step, with one step in flight {_seconds(l['one_in_flight_s'])}, reading once at the end "
+                f"{_seconds(l['back_to_back_s'])}" if (l := t.get("loops")) else ""))
 
 
 def variant_verdict(v: dict) -> str:

@@ -24,7 +24,7 @@ import functools
 import json
 import sys
 import time
-from typing import Callable
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -165,6 +165,7 @@ def time_step(step, state, args, steps: int, after: Callable | None = None, loss
     if timing is not None:
         state, _, enqueue_s, longer_s, first_call_s = _run_steps(compiled, state, args, 2 * steps, [])
         timing.update(steady_state(steps, first_s, longer_s, enqueue_s, first_call_s))
+        state, timing["loops"] = time_loops(compiled, state, args, 2 * steps)
     if after is not None:
         box = [state]
 
@@ -190,6 +191,33 @@ def _run_steps(compiled, state, args, n: int, seen: list):
     enqueued = time.perf_counter() - t0
     jax.block_until_ready(loss)
     return state, loss, enqueued, time.perf_counter() - t0, first
+
+
+def time_loops(compiled, state, args, n: int) -> tuple[Any, dict]:
+    """(state, seconds per step of `n` steps driven as a training loop drives them): each step's
+    batch put from host arrays, as `rmjax.train.fit` puts it, and its loss read on the host
+    `read_each` before the next step is dispatched (fit until session 36), `one_in_flight` once the
+    next is dispatched (fit since), or `back_to_back` once at the end of the `n` (the bound: the
+    device never waits for the host unless the host enqueues more slowly than the device runs)."""
+    host = [np.asarray(a) if isinstance(a, jax.Array) else a for a in args]
+    place = [a.sharding if isinstance(a, jax.Array) else None for a in args]
+
+    def batch():
+        return [jax.device_put(h, p) if p is not None else h for h, p in zip(host, place)]
+
+    out = {"steps": n}
+    for name, lag in (("read_each", 0), ("one_in_flight", 1), ("back_to_back", n)):
+        t0 = time.perf_counter()
+        waiting = []
+        for _ in range(n):
+            state, loss = compiled(state, *batch())
+            waiting.append(loss)
+            if len(waiting) > lag:
+                float(waiting.pop(0))
+        for loss in waiting:
+            float(loss)
+        out[f"{name}_s"] = (time.perf_counter() - t0) / n
+    return state, out
 
 
 def steady_state(steps: int, first_s: float, longer_s: float, enqueue_s: float, first_call_s: float) -> dict:

@@ -473,10 +473,57 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
     last: dict = {}
     batch = first
     t_log, groups_since = time.perf_counter(), 0
+
+    def read(done: int, metrics: dict) -> dict:
+        """Step `done`'s metrics on the host, stopping the run if they are not finite."""
+        nonlocal groups_since
+        metrics = jax.device_get(metrics)
+        # The gradient too: a finite loss (of the parameters before the update) with an inf
+        # gradient has already written NaN into the parameters, which must not be saved.
+        if not (math.isfinite(float(metrics["loss"])) and math.isfinite(float(metrics["grad_norm"]))):
+            kept = run.manager.latest_step()
+            raise NonFiniteLoss(f"non-finite loss ({metrics['loss']}) or gradient norm ({metrics['grad_norm']}) "
+                                f"at step {done}; stopped without saving it, last good checkpoint: "
+                                f"{kept if kept is not None else 'none'}")
+        bar.update(1)
+        groups_since += cfg.groups_per_batch
+        return metrics
+
+    def record(done: int, metrics: dict) -> dict:
+        nonlocal t_log, groups_since
+        dt = time.perf_counter() - t_log
+        out = {"step": done, "loss": float(metrics["loss"]), "pairwise_accuracy": float(metrics["pairwise_accuracy"]),
+               "pairs": int(metrics["pairs"]), "grad_norm": float(metrics["grad_norm"]),
+               "lr": float(schedule(done - 1)), "groups_per_s": groups_since / dt,
+               "comparisons_per_s": float(metrics["pairs"]) * (groups_since / cfg.groups_per_batch) / dt}
+        if task.flops_per_group:
+            out["model_tflops_per_s"] = task.flops_per_group * groups_since / dt / 1e12
+        t_log, groups_since = time.perf_counter(), 0
+        return out
+
+    def write(done: int, out: dict) -> None:
+        nonlocal last
+        if primary:
+            append_json_line(run.metrics, out)
+            tb.scalars(done, {k: v for k, v in out.items() if k != "step"})
+        bar.set_postfix(loss=f"{out['loss']:.4f}", acc=f"{out['pairwise_accuracy']:.3f}")
+        last = out
+
+    # One step stays in flight: a step whose state nothing reads (no checkpoint, evaluation or stop
+    # after it) is checked and logged only once the next one is dispatched, so the device runs that
+    # step while the host waits for, checks and logs this one, and dispatches the one after.
+    # Reading every step before dispatching the next left the device idle for the host's whole
+    # dispatch of each step (BENCHMARKS.md, "The training loop keeps one step in flight").
+    pending = None  # (done, metrics) of the step read after the next one is dispatched
     try:
         for step in range(start, cfg.steps):
             state, metrics = train_step(state, _to_device(batch, batch_sh))
-            groups_since += cfg.groups_per_batch
+            if pending is not None:
+                done, seen = pending
+                pending = None
+                seen = read(done, seen)
+                if done % cfg.log_every == 0:
+                    write(done, record(done, seen))
             done = step + 1
             # While the device runs step n: note the loader's position (batch n + 1 comes next, which
             # is what a checkpoint after step n must store) and prepare that batch on the host.
@@ -487,43 +534,28 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
                     batch = task.prepare(_next_batch(batches, done, cfg.steps, run))
                 except (BatchesRanOut, DataError) as e:  # step `done` is still checked, logged and (below)
                     ran_out = e  # saved: after a damaged record is repaired, the run resumes at its batch
-            metrics = jax.device_get(metrics)
-            # The gradient too: a finite loss (of the parameters before the update) with an inf
-            # gradient has already written NaN into the parameters, which must not be saved.
-            if not (math.isfinite(float(metrics["loss"])) and math.isfinite(float(metrics["grad_norm"]))):
-                kept = run.manager.latest_step()
-                raise NonFiniteLoss(f"non-finite loss ({metrics['loss']}) or gradient norm ({metrics['grad_norm']}) "
-                                    f"at step {done}; stopped without saving it, last good checkpoint: "
-                                    f"{kept if kept is not None else 'none'}")
-            bar.update(1)
             last_step = done == cfg.steps or ran_out is not None  # the run's last: logged and evaluated
             evaluate_now = eval_step is not None and (done % cfg.eval_every == 0 or last_step)
+            stopping = stop.now(done)
+            # A checkpoint, an evaluation or a stop reads the state after this step, which the next
+            # step's dispatch would donate.
+            if not (done % cfg.checkpoint_every == 0 or last_step or stopping or evaluate_now):
+                pending = (done, metrics)
+                continue
+            metrics = read(done, metrics)
             if done % cfg.log_every == 0 or last_step or evaluate_now:
-                dt = time.perf_counter() - t_log
-                record = {"step": done, "loss": float(metrics["loss"]),
-                          "pairwise_accuracy": float(metrics["pairwise_accuracy"]),
-                          "pairs": int(metrics["pairs"]), "grad_norm": float(metrics["grad_norm"]),
-                          "lr": float(schedule(step)), "groups_per_s": groups_since / dt,
-                          "comparisons_per_s": float(metrics["pairs"]) * (groups_since / cfg.groups_per_batch) / dt}
-                if task.flops_per_group:
-                    record["model_tflops_per_s"] = task.flops_per_group * groups_since / dt / 1e12
+                out = record(done, metrics)
                 if evaluate_now:
                     try:
-                        record.update(evaluate(eval_step, state, make_eval_batches(), task.prepare, batch_sh,
-                                               cfg.eval_batches))
+                        out.update(evaluate(eval_step, state, make_eval_batches(), task.prepare, batch_sh,
+                                            cfg.eval_batches))
                     except DataError as e:
                         if jax.process_count() > 1:
                             # Its peers wait in the evaluation's collective: a save's barrier would
                             # hang until orbax's timeout and hide this error.
                             raise
                         eval_failed = e  # the step trained is still logged and (below) saved
-                if primary:
-                    append_json_line(run.metrics, record)
-                    tb.scalars(done, {k: v for k, v in record.items() if k != "step"})
-                bar.set_postfix(loss=f"{record['loss']:.4f}", acc=f"{record['pairwise_accuracy']:.3f}")
-                last = record
-                t_log, groups_since = time.perf_counter(), 0
-            stopping = stop.now(done)
+                write(done, out)
             # Out of batches or held-out data that cannot be read, one process saves what it trained;
             # several cannot agree to save off schedule.
             save_off_schedule = (ran_out is not None or eval_failed is not None) and jax.process_count() == 1

@@ -446,10 +446,42 @@ def test_the_step_a_long_run_sees_is_the_slope_of_two_timed_runs():
     _, _, last, _ = bench_train.time_step(step, jnp.int32(0), (jnp.int32(0),), 3, losses=losses, timing=timing,
                                           after=lambda one, compiled: after.append(float(one())))
     assert losses == [0.0, 1.0, 2.0, 3.0] and last == 3.0  # the warm-up, 3 timed steps, whose last it returns
-    assert after == [10.0]  # 1 + 3 + 6 calls before it
+    assert after == [28.0]  # 1 + 3 + 6 calls, then 6 of each of the 3 loops
     assert (timing["steps"], timing["longer_steps"]) == (3, 6) and timing["longer_s"] > 0 < timing["first_s"]
     assert timing["fixed_s"] == pytest.approx(timing["first_s"] - 3 * timing["step_s"])
     assert 0 < timing["first_call_s"] <= 6 * timing["enqueue_s"]
+    assert timing["loops"]["steps"] == 6 and all(timing["loops"][f"{n}_s"] > 0 for n in LOOPS)
+    assert "; as a training loop, reading each loss before the next step " in bench_suite.steady_state_line(timing)
+
+
+LOOPS = ("read_each", "one_in_flight", "back_to_back")
+
+
+def test_the_training_loops_read_each_loss_one_step_late_or_at_the_end():
+    """`bench_train.time_loops` drives 3 steps three ways, in this order of dispatches (d) and
+    loss reads (r), each step's batch put on the device afresh from the host's copy."""
+    import jax.numpy as jnp
+
+    events = []
+
+    class Loss:
+        def __init__(self, i):
+            self.i = i
+
+        def __float__(self):
+            events.append(f"r{self.i}")
+            return 0.0
+
+    def compiled(calls, x):
+        assert isinstance(x, jax.Array) and int(x) == 7
+        events.append(f"d{calls % 3}")
+        return calls + 1, Loss(calls % 3)
+
+    calls, got = bench_train.time_loops(compiled, 0, (jnp.int32(7),), 3)
+    assert calls == 9 and got["steps"] == 3 and all(got[f"{n}_s"] > 0 for n in LOOPS)
+    assert " ".join(events) == ("d0 r0 d1 r1 d2 r2 "  # read_each
+                                "d0 d1 r0 d2 r1 r2 "  # one_in_flight, as rmjax.train.fit
+                                "d0 d1 d2 r0 r1 r2")  # back_to_back
 
 
 def test_compile_only_allocates_nothing_and_sizes_the_arguments(tmp_path):

@@ -150,6 +150,40 @@ def test_eval_runs_on_its_own_schedule(prefs, tmp_path):
     assert [r["step"] for r in rows if "eval_pairwise_accuracy" in r] == [3, 6, 9]
 
 
+def test_a_step_is_read_after_the_next_is_dispatched_unless_its_state_is_saved(prefs, tmp_path, monkeypatch):
+    """The device runs step n + 1 while the host reads step n's metrics, except where the state
+    after step n is saved (checkpoint_every 4, and the last step): that step is read and saved
+    before the next dispatch would donate its state. Dispatches d, metric reads r, saves s."""
+    import rmjax.train as train_mod
+
+    events, dispatched = [], {}
+    make = train_mod.make_train_step
+
+    def recording_make(*a, **kw):
+        step_fn, batch_sh = make(*a, **kw)
+
+        def step(state, batch):
+            state, metrics = step_fn(state, batch)
+            dispatched[id(metrics)] = len(dispatched) + 1
+            events.append(f"d{len(dispatched)}")
+            return state, metrics
+
+        return step, batch_sh
+
+    device_get, save = jax.device_get, train_mod.Run.save
+    monkeypatch.setattr(train_mod, "make_train_step", recording_make)
+    monkeypatch.setattr(jax, "device_get", lambda x: (events.append(f"r{dispatched[id(x)]}") if id(x) in dispatched
+                                                      else None) or device_get(x))
+    monkeypatch.setattr(train_mod.Run, "save", lambda self, step, *a: events.append(f"s{step}") or save(self, step, *a))
+    cfg = TrainConfig(steps=9, groups_per_batch=8, log_every=2, checkpoint_every=4, async_checkpoints=False)
+    loader = LoaderConfig(prefs, groups_per_batch=8, image_size=(8, 8), vocab_size=toy_reward.V, seed=1,
+                          num_epochs=None, process_index=0, process_count=1)
+    out = str(tmp_path / "run")
+    fit(toy_reward.task(), cfg, out, resolved(cfg, loader=loader), lambda: iter(make_loader(loader)), progress=False)
+    assert " ".join(events) == "d1 d2 r1 d3 r2 d4 r3 r4 s4 d5 d6 r5 d7 r6 d8 r7 r8 s8 d9 r9 s9"
+    assert logged_steps(out) == [2, 4, 6, 8, 9]
+
+
 def test_batches_running_out_before_the_last_step_is_a_clear_error_that_keeps_what_was_trained(prefs, tmp_path):
     """A loader of one pass (num_epochs=1) with fewer batches than the run's steps: `fit` saves the
     steps it trained, logs that last step (off the log schedule) and says where the batches ended
