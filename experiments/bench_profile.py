@@ -403,8 +403,10 @@ def kernel_floor(profile: dict, flops: float, peak: dict | None) -> dict | None:
     (`OPTIMIZER_SOURCE` fusions) at the card's full bandwidth, with every other kernel and every
     gap at zero; and the MFU of `flops` that allows. A lower bound on the time: the optimizer's
     bytes are those of the traffic's top sources rooted in `apply_updates` (`optimizer_found`
-    False: none there, so not counted). None without a trace, the program's traffic (traces
-    before session 31 have none) or a peak."""
+    False: none there, so not counted). With the traffic's bytes by kind, also `program_s`: the
+    matmuls and attention as they ran plus every other kernel's bytes (`program_bytes`) at full
+    bandwidth, the least this compiled program can take. None without a trace, the program's
+    traffic (traces before session 31 have none) or a peak."""
     cats = profile.get("by_category_s")
     if "error" in profile or not cats or not peak or "traffic" not in profile:
         return None
@@ -413,6 +415,13 @@ def kernel_floor(profile: dict, flops: float, peak: dict | None) -> dict | None:
            "optimizer_bytes": sum(opt), "optimizer_s": sum(opt) / peak["hbm"], "optimizer_found": bool(opt)}
     out["seconds"] = out["matmul_s"] + out["attention_s"] + out["optimizer_s"]
     out["mfu"] = flops / out["seconds"] / peak["bf16"]
+    # The floor of this compiled program rather than of the step: every kernel but the matmuls and
+    # the attention at full bandwidth on the bytes it moves, the optimizer's among them.
+    moved = sum(b for kind, b in profile["traffic"].get("bytes", {}).items() if kind not in ("matmul", "attention"))
+    if moved:
+        out["program_bytes"] = moved
+        out["program_s"] = out["matmul_s"] + out["attention_s"] + moved / peak["hbm"]
+        out["program_mfu"] = flops / out["program_s"] / peak["bf16"]
     return out
 
 
@@ -426,6 +435,10 @@ def kernel_floor_line(floor: dict) -> str:
         line += " (no attention kernels: the attention's score-sized softmax passes are left out, so this bound is loose)"
     if not floor.get("optimizer_found", True):
         line += " (no optimizer fusion among the traffic's top sources, so its bytes are not counted)"
+    if floor.get("program_s"):
+        line += (f"; this compiled program's floor, every other kernel at the card's bandwidth on the "
+                 f"{floor['program_bytes'] / 1e9:.1f} GB it moves: {floor['program_s'] * 1e3:.2f} ms, at most "
+                 f"{100 * floor['program_mfu']:.1f}% MFU")
     return line
 
 

@@ -896,6 +896,9 @@ def rows_train(jobs_out, peak) -> list[dict]:
             note += f"; the step traced and compiled in {_seconds(r['compile_s'])}"
         if r.get("timing"):
             note += "; " + steady_state_line(r["timing"])
+            long_step = r["timing"]["step_s"]
+            if peak and long_step > 0:  # the timed mean carries a run's start; a long run pays it once
+                note += f"; MFU over a long run {100 * w['flops'] / long_step / peak['bf16']:.1f}%"
         if r.get("gemm") and step:
             # The measured floor: the step's Linear matmuls alone, at the rate this card reaches on
             # their shapes (attention, norms, the update and everything else come on top of it).

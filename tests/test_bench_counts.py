@@ -279,7 +279,15 @@ def test_kernel_floor_keeps_the_steps_matmul_attention_and_optimizer_kernels():
     assert abs(floor["optimizer_s"] - 29.34e9 / 3.35e12) < 1e-9 and floor["optimizer_bytes"] == 29.34e9
     assert abs(floor["seconds"] - 57.308e-3) < 1e-5 and abs(floor["mfu"] - 0.436) < 5e-4
     line = kernel_floor_line(floor)
-    assert "= 57.31 ms, so at most 43.6% MFU" in line and "loose" not in line
+    assert "= 57.31 ms, so at most 43.6% MFU" in line and "loose" not in line and "program" not in line
+    # With the bytes by kind (session 36's trace of that step at pack 8): the matmuls and attention
+    # as they ran plus 67.9 GB of other kernels at 3.35 TB/s (20.269 ms) = 68.819 ms, 36.3%.
+    moved = {**profile, "traffic": {**profile["traffic"],
+                                    "bytes": {"fusion": 67.8e9, "other": 0.1e9, "matmul": 40.3e9, "attention": 6.8e9}}}
+    program = kernel_floor(moved, 24.71e12, PEAKS["h100"])
+    assert program["program_bytes"] == pytest.approx(67.9e9) and program["seconds"] == floor["seconds"]
+    assert abs(program["program_s"] - 68.819e-3) < 1e-5 and abs(program["program_mfu"] - 0.3630) < 5e-4
+    assert "on the 67.9 GB it moves: 68.82 ms, at most 36.3% MFU" in kernel_floor_line(program)
     einsum = {**profile, "by_category_s": {"matmul": 42.81e-3, "other": 36.56e-3}}
     assert "loose" in kernel_floor_line(kernel_floor(einsum, 24.71e12, PEAKS["h100"]))
     assert kernel_floor({"error": "no device kernels"}, 1e12, PEAKS["h100"]) is None
