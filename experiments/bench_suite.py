@@ -333,7 +333,7 @@ def worker_train(args, sz, emit) -> dict:
                                           gemm_dtype=jnp.bfloat16 if gpu else jnp.float32, prefix=prefix, suffix=suffix,
                                           hlo_path=hlo, previous=args.previous_layouts,
                                           variants=[json.loads(v) for v in args.xla_variant], packs=args.train_pack,
-                                          on_update=so_far))
+                                          fit_optimizer=args.fit_optimizer, on_update=so_far))
                 except Exception as e:  # noqa: BLE001 -- one OOM row must not end the others
                     if not is_oom(e):
                         raise
@@ -359,7 +359,8 @@ def worker_train(args, sz, emit) -> dict:
 
 def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gemm_dtype, prefix: int,
                suffix: int, hlo_path: str | None = None, previous: bool = False,
-               variants: list[dict] = (), packs: list[int] = (), on_update=None) -> dict:
+               variants: list[dict] = (), packs: list[int] = (), fit_optimizer: bool = False,
+               on_update=None) -> dict:
     """One train row's measurements: the step's time (grouped: also `bench_train.steady_state`'s
     split of it; and, with `attribute`, its parts and its
     Linear matmuls timed alone; with `profile`, a device trace of 3 more steps, the step's optimized
@@ -420,6 +421,15 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
             out.setdefault("variants", []).append({"options": o, **_step_variant(cfg, mode, batch, sz, losses,
                                                                                  options=o)})
             update(out)
+        if fit_optimizer:
+            # The row's Adam has no clipping, as the peer's AdamW; `rmjax.train.fit` clips to 0.3
+            # first (a global norm over every gradient). Its first update is Adam's sign step either
+            # way, so the losses still check to rounding. Constant lr, as the row's.
+            from rmjax.train import OptimConfig, TrainConfig, make_optimizer
+
+            tx = make_optimizer(TrainConfig(optim=OptimConfig(warmup_frac=0.0)))
+            out["fit_optimizer"] = _step_variant(cfg, mode, batch, sz, losses, tx=tx)
+            update(out)
         if cfg.attention != "einsum":  # only the fused attention packs rows
             from rmjax.models.decoder import TRAIN_PACK
 
@@ -436,8 +446,9 @@ LOSS_TOLERANCE = 1e-2  # a step variant's losses against the row's, relative: bf
 
 
 def _step_variant(cfg, mode: str, batch, sz, losses: list[float], *, options: dict | None = None,
-                  context=contextlib.nullcontext) -> dict:
-    """The step built and traced inside `context`, compiled with XLA `options`, timed as the row's
+                  context=contextlib.nullcontext, tx=None) -> dict:
+    """The step built and traced inside `context`, compiled with XLA `options` (with optimizer `tx`
+    where given), timed as the row's
     step is, from the same initial weights, against the row's `losses` (`time_step`'s): {"step_s",
     "losses", "first_rel" (the loss at the initial weights), "update_rel" (after one update), "loss_rel"
     (after the last step), "passed"}, or {"error"} if it cannot compile or run: a variant is a side
@@ -452,7 +463,7 @@ def _step_variant(cfg, mode: str, batch, sz, losses: list[float], *, options: di
     got = []
     try:
         with context():
-            step, state, _ = bench_train.make_step(cfg, mode, compiler_options=options)
+            step, state, _ = bench_train.make_step(cfg, mode, compiler_options=options, tx=tx)
             dt, _, _, _ = bench_train.time_step(step, state, batch, sz["steps"], losses=got)
     except Exception as e:  # noqa: BLE001
         return {"error": oom_message(e) if is_oom(e) else f"{type(e).__name__}: {str(e)[:300]}"}
@@ -682,7 +693,8 @@ def jobs(path: str, args, sz: dict, raw: str) -> list[tuple[str, list[str]]]:
     me = [py, os.path.abspath(__file__), "--out", args.out, "--task", args.task] + (["--quick"] if args.quick else []) \
         + (["--byte-prompt"] if args.byte_prompt else []) + (["--no-attribution"] if args.no_attribution else []) \
         + (["--groups", str(args.groups)] if args.groups else []) + ["--attention", args.attention, "--remat", args.remat] \
-        + beside + [x for n in args.train_pack for x in ("--train-pack", str(n))]
+        + beside + [x for n in args.train_pack for x in ("--train-pack", str(n))] \
+        + (["--fit-optimizer"] if args.fit_optimizer else [])
     if path == "score":
         return [("score", [py, os.path.join(HERE, "bench_latency.py"), "--verifier-preset", sz["verifier"],
                            "--policy-preset", sz["policy"], "--parts", "verifier", "--batches", sz["score_batches"],
@@ -937,6 +949,8 @@ def rows_train(jobs_out, peak) -> list[dict]:
                 note += "; " + kernel_floor_line(floor)
         others = ([(r["previous"]["what"], r["previous"])] if r.get("previous") else []) \
             + [(f"compiled with {json.dumps(v['options'])}", v) for v in r.get("variants", [])] \
+            + ([("with rmjax.train's optimizer (clip to 0.3, then AdamW)", r["fit_optimizer"])]
+               if r.get("fit_optimizer") else []) \
             + [(f"{v['pack']} rows a query sequence under the gradient"
                 + (f" (asked {v['asked']}: a group has only K)" if v.get("asked", v["pack"]) != v["pack"] else "")
                 + f" (against {v['default']})", v) for v in r.get("packs", [])]
@@ -1159,6 +1173,10 @@ def main(argv=None) -> int:
                    help="train paths with a fused --attention (xla, cudnn): also time the grouped step with P "
                         "candidate rows packed a query sequence in the attention under the gradient (the default "
                         "is rmjax.models.decoder.TRAIN_PACK), its losses held to the step's; repeat for more")
+    p.add_argument("--fit-optimizer", action="store_true",
+                   help="train paths: also time the grouped step with rmjax.train's optimizer (gradients clipped to "
+                        "a global norm of 0.3, then AdamW, as `rmjax verifier train` runs; the rows' Adam has no "
+                        "clipping, as the PyTorch peer's), its losses held to the step's")
     p.add_argument("--no-fp32-check", dest="fp32_check", action="store_false",
                    help="skip bench_latency's strict fp32 scoring check (saves a 7B fp32 build and compile)")
     p.add_argument("--peak", choices=sorted(PEAKS), default=None,

@@ -69,16 +69,18 @@ def loss_fn(mode: str):
     return loss
 
 
-def make_step(cfg, mode: str, parts: bool = False, abstract: bool = False, compiler_options: dict | None = None):
+def make_step(cfg, mode: str, parts: bool = False, abstract: bool = False, compiler_options: dict | None = None,
+              tx=None):
     """(jitted train step `(state, *batch) -> (state, loss)`, state, model); with `parts`, also
     {"forward": loss only, "grad": loss and gradients without the update}, for attributing the step.
     With `abstract`, state and model hold shapes and dtypes only (nothing allocated): enough to
     lower and compile the step, as `compile_step` does. `compiler_options` (XLA's debug options,
-    {"xla_gpu_dot_merger_threshold_mb": 0}, say) compile the step with those set."""
+    {"xla_gpu_dot_merger_threshold_mb": 0}, say) compile the step with those set. `tx` is the
+    optimizer (default Adam at 2e-5, as the PyTorch peer's AdamW: no clipping)."""
 
     def build():
         model = build_verifier(cfg, 0)
-        return model, nnx.Optimizer(model, optax.adam(2e-5), wrt=trainable_filter(cfg.lora))
+        return model, nnx.Optimizer(model, tx or optax.adam(2e-5), wrt=trainable_filter(cfg.lora))
 
     model, opt = nnx.eval_shape(build) if abstract else build()
     graphdef, state = nnx.split((model, opt))

@@ -390,9 +390,9 @@ def test_train_packs_are_checked_before_anything_runs(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
     args = argparse.Namespace(
         byte_prompt=False, previous_layouts=False, xla_variant=[], train_pack=[4, 8], out="o", task="t", quick=True,
-        no_attribution=True, groups=None, attention="cudnn", remat="auto", fp32_check=True)
+        no_attribution=True, groups=None, attention="cudnn", remat="auto", fp32_check=True, fit_optimizer=True)
     command = dict(bench_suite.jobs("train", args, bench_suite.sizes(quick=True), "raw"))["train"]
-    assert " --train-pack 4 --train-pack 8" in " ".join(command)
+    assert " --train-pack 4 --train-pack 8 --fit-optimizer" in " ".join(command)
 
 
 def test_a_training_step_at_another_pack_is_timed_beside_and_held_to_the_default_one(monkeypatch):
@@ -553,7 +553,7 @@ def test_train_rows_retry_with_remat_after_running_out_of_memory(monkeypatch):
     monkeypatch.setattr(bench_train, "time_attention", lambda *a, **kw: {"einsum": {"seconds": 0.0, "calls": {}}})
     args = argparse.Namespace(worker="train", remat="auto", attention="einsum", byte_prompt=False, no_attribution=True,
                               out="unused", previous_layouts=False,
-                              xla_variant=[], train_pack=[])
+                              xla_variant=[], train_pack=[], fit_optimizer=False)
     sz = bench_suite.sizes(quick=True)
     emitted = []
     rows = bench_suite.worker_train(args, sz, lambda res: emitted.append(len(res["rows"])))["rows"]
@@ -693,7 +693,7 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
     args = argparse.Namespace(worker="train_lora", remat="auto", attention="einsum", byte_prompt=False,
                               no_attribution=False, out=str(tmp_path), previous_layouts=True,
                               xla_variant=['{"xla_gpu_dot_merger_threshold_mb": 0}', '{"xla_gpu_no_such_flag": 1}'],
-                              train_pack=[4])
+                              train_pack=[4], fit_optimizer=True)
     (tmp_path / "raw").mkdir()
     sz = {**bench_suite.sizes(quick=True), "steps": 1}
     emitted = []
@@ -702,7 +702,8 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
     # The grouped row went out timed before its side variants were built, and again after each.
     firsts = [e[0] for e in emitted if len(e) == 1]
     assert firsts[0]["step_s"] == rows[0]["step_s"] and "previous" not in firsts[0] and "variants" not in firsts[0]
-    assert [len(e.get("variants", [])) for e in firsts] == [0, 0, 1, 2, 2]
+    assert [len(e.get("variants", [])) for e in firsts] == [0, 0, 1, 2, 2, 2]
+    assert "fit_optimizer" in firsts[4] and "fit_optimizer" not in firsts[3]
     assert firsts[-1]["variants"] == rows[0]["variants"]
     grouped = rows[0]
     assert grouped["config"]["dtype"] == "bfloat16" and grouped["config"]["param_dtype"] == "bfloat16"
@@ -722,6 +723,9 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
     merged, refused = grouped["variants"]
     assert merged["options"] == {"xla_gpu_dot_merger_threshold_mb": 0} and merged["passed"]
     assert "packs" not in grouped  # the einsum attention packs nothing
+    # ... and with rmjax.train's optimizer: clipping before Adam's sign-like first update, so to rounding.
+    clipped = grouped["fit_optimizer"]
+    assert clipped["passed"] and clipped["step_s"] > 0 and "fit_optimizer" not in rows[1]
     assert "No such compile option" in refused["error"] and "variants" not in rows[1]
     # ... and the optimized program its kernels are named from came back beside raw/train_lora.json.
     assert [p.name for p in (tmp_path / "raw").iterdir()] == ["train_lora_grouped.hlo.txt.gz"]
@@ -736,6 +740,7 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
     assert "backward without its barrier (before session 31): " in table() and "(both within 1e-2)" in table()
     assert 'compiled with {"xla_gpu_dot_merger_threshold_mb": 0}: ' in table()
     assert 'compiled with {"xla_gpu_no_such_flag": 1}: **FAILED**: ' in table()
+    assert "; with rmjax.train's optimizer (clip to 0.3, then AdamW): " in table()
     grouped["step_s"] = grouped["grad_s"] - 1e-3
     assert "the whole step 1.00 ms faster than that (no update time" in table() and "update -" not in table()
     # A peer kept from an earlier call (its own job skipped for time in this one) says so in the row.
@@ -976,7 +981,7 @@ def test_cudnn_is_a_side_figure_after_the_rows_unless_the_rows_use_it(monkeypatc
         order.clear()
         args = argparse.Namespace(worker="train", remat="off", attention=attention, byte_prompt=False,
                                   no_attribution=True, out="unused", previous_layouts=False,
-                              xla_variant=[], train_pack=[])
+                                  xla_variant=[], train_pack=[], fit_optimizer=False)
         rows = bench_suite.worker_train(args, sz, lambda res: None)["rows"]
         assert order == want and "cudnn" in rows[0]["attention_alone"]
 
