@@ -512,8 +512,9 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
     # One step stays in flight: a step whose state nothing reads (no checkpoint, evaluation or stop
     # after it) is checked and logged only once the next one is dispatched, so the device runs that
     # step while the host waits for, checks and logs this one, and dispatches the one after.
-    # Reading every step before dispatching the next left the device idle for the host's whole
-    # dispatch of each step (BENCHMARKS.md, "The training loop keeps one step in flight").
+    # Reading every step before dispatching the next let the device's queue run dry each step, and
+    # each restart from an empty queue cost a `1b` step on an H100 about 35 ms: 104.7 ms a step
+    # against 70.3 (BENCHMARKS.md, "One H100, fourth time").
     pending = None  # (done, metrics) of the step read after the next one is dispatched
     try:
         for step in range(start, cfg.steps):

@@ -280,8 +280,8 @@ def test_kernel_floor_keeps_the_steps_matmul_attention_and_optimizer_kernels():
     assert abs(floor["seconds"] - 57.308e-3) < 1e-5 and abs(floor["mfu"] - 0.436) < 5e-4
     line = kernel_floor_line(floor)
     assert "= 57.31 ms, so at most 43.6% MFU" in line and "loose" not in line and "program" not in line
-    # With the bytes by kind (session 36's trace of that step at pack 8): the matmuls and attention
-    # as they ran plus 67.9 GB of other kernels at 3.35 TB/s (20.269 ms) = 68.819 ms, 36.3%.
+    # With the bytes by kind (as session 36's trace of the step at pack 8 counted them): the matmuls
+    # and attention as they ran plus 67.9 GB of other kernels at 3.35 TB/s (20.269 ms) = 68.819 ms, 36.3%.
     moved = {**profile, "traffic": {**profile["traffic"],
                                     "bytes": {"fusion": 67.8e9, "other": 0.1e9, "matmul": 40.3e9, "attention": 6.8e9}}}
     program = kernel_floor(moved, 24.71e12, PEAKS["h100"])
