@@ -393,12 +393,22 @@ def make_eval_step(task: Task, cfg: TrainConfig, graphdef, shardings, batch_sh):
 def evaluate(eval_step, state, batches: Iterator[dict], prepare, batch_sh, limit: int) -> dict:
     """Pair-weighted held-out pairwise accuracy over up to `limit` batches (0: all)."""
     pairs = correct = 0.0
+    waiting = []  # one batch in flight, as in `fit`: reading each before the next drains the device's queue
+
+    def count(m):
+        nonlocal pairs, correct
+        m = jax.device_get(m)
+        pairs += float(m["pairs"])
+        correct += float(m["pairwise_accuracy"]) * float(m["pairs"])
+
     for i, batch in enumerate(batches):
         if limit and i >= limit:
             break
-        m = jax.device_get(eval_step(state, _to_device(prepare(batch), batch_sh)))
-        pairs += float(m["pairs"])
-        correct += float(m["pairwise_accuracy"]) * float(m["pairs"])
+        waiting.append(eval_step(state, _to_device(prepare(batch), batch_sh)))
+        if len(waiting) > 1:
+            count(waiting.pop(0))
+    for m in waiting:
+        count(m)
     return {"eval_pairwise_accuracy": correct / pairs if pairs else float("nan"), "eval_pairs": pairs}
 
 
