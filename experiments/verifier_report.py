@@ -39,6 +39,7 @@ from rmjax import actions
 from rmjax.actions import ActionStats
 from rmjax.errors import ConfigError, DataError
 from rmjax.fileio import atomic_write_figure, atomic_write_json, atomic_write_text, require_results_folder
+from rmjax.inflight import one_ahead
 from rmjax.instructions import encode_instructions
 from rmjax.losses import preference_scores
 from rmjax.models.bound import bind_shared
@@ -208,9 +209,10 @@ class LoadedVerifier:
         out = np.empty(candidates.shape[:2], np.float32)
         bar = tqdm(total=heldout.size, desc=desc or f"score {self.label}", unit="group", file=sys.stderr,
                    disable=not progress)
-        for start, stop, _ in _batches(heldout.size, batch):
-            r = self._score(_pad(images[start:stop], batch), _pad(prompt.prefix_ids[start:stop], batch),
-                            _pad(prompt.prefix_mask[start:stop], batch), _pad(tokens[start:stop], batch))
+        calls = ((start, stop, self._score(_pad(images[start:stop], batch), _pad(prompt.prefix_ids[start:stop], batch),
+                                           _pad(prompt.prefix_mask[start:stop], batch), _pad(tokens[start:stop], batch)))
+                 for start, stop, _ in _batches(heldout.size, batch))
+        for start, stop, r in one_ahead(calls):
             out[start:stop] = np.asarray(r)[: stop - start]
             bar.update(stop - start)
         bar.close()
@@ -298,12 +300,16 @@ def policy_samples(policy, heldout: HeldOut, n: int, temperature: float, seed: i
     samples = np.empty((heldout.size, n, actions.ACTION_DIM), np.float32)
     greedy = np.empty((heldout.size, actions.ACTION_DIM), np.float32)
     bar = tqdm(total=heldout.size, desc=desc, unit="group", file=sys.stderr, disable=not progress)
-    for start, stop, b in _batches(heldout.size, batch):
-        obs = {"image": _pad(images[start:stop], batch), "state": _pad(heldout.state[start:stop], batch)}
-        ins = _pad(instr[start:stop], batch)
-        k = jax.random.fold_in(key, b)
-        samples[start:stop] = np.asarray(policy.sample(k, obs, ins, n, temperature))[: stop - start]
-        greedy[start:stop] = np.asarray(policy.sample(k, obs, ins, 1, 0.0))[: stop - start, 0]
+    def calls():
+        for start, stop, b in _batches(heldout.size, batch):
+            obs = {"image": _pad(images[start:stop], batch), "state": _pad(heldout.state[start:stop], batch)}
+            ins = _pad(instr[start:stop], batch)
+            k = jax.random.fold_in(key, b)
+            yield start, stop, policy.sample(k, obs, ins, n, temperature), policy.sample(k, obs, ins, 1, 0.0)
+
+    for start, stop, drawn, best in one_ahead(calls()):
+        samples[start:stop] = np.asarray(drawn)[: stop - start]
+        greedy[start:stop] = np.asarray(best)[: stop - start, 0]
         bar.update(stop - start)
     bar.close()
     return samples, greedy

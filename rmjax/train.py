@@ -18,6 +18,7 @@ one before it is used (none restoring is an error, not a fresh start). Metrics g
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -42,6 +43,7 @@ from rmjax.checkpoint import (check_shapes, checkpoint_manager, item_metadata_tr
 from rmjax.errors import ConfigError, DataError, NonFiniteLoss, UserError, brief
 from rmjax.fileio import (append_json_line, atomic_write_bytes, atomic_write_text, read_config,
                           read_json_lines, read_json_object, require_folder, truncate_json_lines)
+from rmjax.inflight import one_ahead
 from rmjax.losses import grouped_margin_bradley_terry, rmse_regression
 from rmjax.sharding import batch_sharding, make_mesh, state_shardings
 
@@ -393,22 +395,12 @@ def make_eval_step(task: Task, cfg: TrainConfig, graphdef, shardings, batch_sh):
 def evaluate(eval_step, state, batches: Iterator[dict], prepare, batch_sh, limit: int) -> dict:
     """Pair-weighted held-out pairwise accuracy over up to `limit` batches (0: all)."""
     pairs = correct = 0.0
-    waiting = []  # one batch in flight, as in `fit`: reading each before the next drains the device's queue
-
-    def count(m):
-        nonlocal pairs, correct
+    calls = (eval_step(state, _to_device(prepare(batch), batch_sh))
+             for batch in (itertools.islice(batches, limit) if limit else batches))
+    for m in one_ahead(calls):
         m = jax.device_get(m)
         pairs += float(m["pairs"])
         correct += float(m["pairwise_accuracy"]) * float(m["pairs"])
-
-    for i, batch in enumerate(batches):
-        if limit and i >= limit:
-            break
-        waiting.append(eval_step(state, _to_device(prepare(batch), batch_sh)))
-        if len(waiting) > 1:
-            count(waiting.pop(0))
-    for m in waiting:
-        count(m)
     return {"eval_pairwise_accuracy": correct / pairs if pairs else float("nan"), "eval_pairs": pairs}
 
 
@@ -522,9 +514,9 @@ def fit(task: Task, cfg: TrainConfig, run_dir: str, resolved_config: dict,
     # One step stays in flight: a step whose state nothing reads (no checkpoint, evaluation or stop
     # after it) is checked and logged only once the next one is dispatched, so the device runs that
     # step while the host waits for, checks and logs this one, and dispatches the one after.
-    # Reading every step before dispatching the next let the device's queue run dry each step, and
-    # each restart from an empty queue cost a `1b` step on an H100 about 35 ms: 104.7 ms a step
-    # against 70.3 (BENCHMARKS.md, "One H100, fourth time").
+    # Reading every step before dispatching the next let the device's queue run dry each step
+    # (`rmjax.inflight` says what that cost); `one_ahead` does not fit here, where a step that is
+    # saved must be read before the next dispatch donates its state.
     pending = None  # (done, metrics) of the step read after the next one is dispatched
     try:
         for step in range(start, cfg.steps):
