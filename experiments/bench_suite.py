@@ -394,8 +394,9 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
     traced = {}
     after = (lambda one, compiled: traced.update(device_profile(one, hlo_text=compiled.as_text(), hlo_path=hlo_path))
              ) if profile else None
-    # The grouped step's time split into a long run's step and a cost paid once a timed run: 2 *
-    # steps more of it, 0.5 s for `1b` and 3 s for llava-7b (the per-pair 7B step's would be 20 s).
+    # The grouped step's time split into a long run's step and a cost paid once a timed run, then
+    # the training loops: 8 * steps more of it (2 * steps, then 2 * steps for each of 3 loops),
+    # about 2 s for `1b` and 12 s for llava-7b on an H100 (the per-pair 7B step's would be 85 s).
     losses, timing = [], ({} if mode == "grouped" else None)
     dt, flops, loss, compile_s = bench_train.time_step(step, state, batch, sz["steps"], after=after, losses=losses,
                                                        timing=timing)
