@@ -369,6 +369,20 @@ def judge(c: dict, rounding: float | None) -> None:
 LAYOUT_TOLERANCE = {"float32": 1e-5, "bfloat16": 2e-2}
 
 
+def variant_tolerance(dtype: str, rounding: float | None, scale: float) -> float:
+    """The relative tolerance of the joint pass compiled under other XLA options (`--xla-variant`)
+    against itself, its rewards' largest magnitude `scale`. Our own layouts are held to
+    `LAYOUT_TOLERANCE`: the same products in another arrangement. An option that regroups the
+    products (the dot merger off, say) moves bf16 rounding as much as bf16 itself moves the rewards
+    from fp32, which on random 7B weights is several % (an H100, session 37: 7.8e-2 of rewards up to
+    1.68). So where that rounding was measured on the same weights (`judge`'s yardstick), a variant
+    may differ by what `judge` allows the bf16 path itself: 4x that rounding + 1e-4 of `scale`."""
+    tol = LAYOUT_TOLERANCE[dtype]
+    if dtype == "float32" or rounding is None or scale <= 0:
+        return tol
+    return max(tol, (4 * rounding + 1e-4 * scale) / scale)
+
+
 def time_packing(v_cfg, prefix: int, suffix: int, candidates, impl: str, repeats: int) -> dict:
     """Forward time of one decoder layer's shared-block attention at the scoring shapes (one
     group of C candidates, `suffix` tokens each, over a `prefix`-token cache; the model's heads;
@@ -444,7 +458,9 @@ def _beside_lines(what: str, times: dict, joint: dict, batch: int | None, error=
             continue
         vs = f" against the joint pass's {joint[int(b)]['median_ms']:.2f} ms" if int(b) in joint else ""
         lines.append(f"{what}, batch {b}: {t['median_ms']:.2f} ms{vs}; "
-                     f"rewards vs joint {t['rel_diff_vs_joint']:.1e} relative" + ("" if t["passed"] else " **FAIL**"))
+                     f"rewards vs joint {t['rel_diff_vs_joint']:.1e} relative"
+                     + (f" (tolerance {t['tolerance']:.1e})" if "tolerance" in t else "")
+                     + ("" if t["passed"] else " **FAIL**"))
     return lines
 
 
@@ -783,9 +799,10 @@ def main(argv=None) -> int:
         save()
 
         def beside(before, times: dict, name: str, refusals: bool = False) -> bool:
-            """`before` timed at the side batches into `times`, its rewards held to the joint pass's:
-            whether all agree. Only running out of memory is recorded, or with `refusals` any
-            error (an XLA option this XLA does not take); anything else is a bug."""
+            """`before` timed at the side batches into `times`, its rewards held to the joint pass's
+            (a layout within `LAYOUT_TOLERANCE`; with `refusals`, an XLA variant, within
+            `variant_tolerance`): whether all agree. Only running out of memory is recorded, or with
+            `refusals` any error (an XLA option this XLA does not take); anything else is a bug."""
             for b in side_batches:
                 tokens = candidate_tokens(b)
                 call = (v_image_dev, prompt_dev, tokens)
@@ -797,9 +814,11 @@ def main(argv=None) -> int:
                     times[str(b)] = {"error": oom_message(e) if is_oom(e) else f"{type(e).__name__}: {str(e)[:300]}"}
                     continue
                 joint, other = (np.asarray(f(*call), np.float64) for f in (scorers.shared, before))
-                rel = float(np.abs(other - joint).max() / max(float(np.abs(joint).max()), 1e-30))
-                times[str(b)] = {"median_ms": r["median_ms"], "rel_diff_vs_joint": rel,
-                                 "passed": rel <= LAYOUT_TOLERANCE[dtype]}
+                scale = float(np.abs(joint).max())
+                rel = float(np.abs(other - joint).max() / max(scale, 1e-30))
+                tol = variant_tolerance(dtype, rounding, scale) if refusals else LAYOUT_TOLERANCE[dtype]
+                times[str(b)] = {"median_ms": r["median_ms"], "rel_diff_vs_joint": rel, "tolerance": tol,
+                                 "passed": rel <= tol}
                 print(f"verifier {name} batch {b}: " + json.dumps(times[str(b)]), file=sys.stderr)
             return all(t.get("passed", True) for t in times.values())
 

@@ -397,7 +397,7 @@ def lines(profile: dict, what: str = "the step") -> list[str]:
 OPTIMIZER_SOURCE = "update.py:"
 
 
-def kernel_floor(profile: dict, flops: float, peak: dict | None) -> dict | None:
+def kernel_floor(profile: dict, flops: float, peak: dict | None, least_bytes: float | None = None) -> dict | None:
     """The least time a traced train step could take keeping the kernels it cannot do without as
     they ran: its matmul and attention kernels' measured time, plus its optimizer's bytes
     (`OPTIMIZER_SOURCE` fusions) at the card's full bandwidth, with every other kernel and every
@@ -405,8 +405,13 @@ def kernel_floor(profile: dict, flops: float, peak: dict | None) -> dict | None:
     bytes are those of the traffic's top sources rooted in `apply_updates` (`optimizer_found`
     False: none there, so not counted). With the traffic's bytes by kind, also `program_s`: the
     matmuls and attention as they ran plus every other kernel's bytes (`program_bytes`) at full
-    bandwidth, the least this compiled program can take. None without a trace, the program's
-    traffic (traces before session 31 have none) or a peak."""
+    bandwidth, the least this compiled program can take. With `least_bytes` (what the step's work
+    outside its matmuls and attention must move at the least, `bench_suite.elementwise_bytes`),
+    also `least_s`: the matmuls and attention as they ran plus those bytes at the card's bandwidth,
+    the least any program built on those library kernels can take; and `least_measured_s`, the same
+    at the bandwidth the optimizer's own kernels reached in the trace (`optimizer_tbs`, its bytes
+    over their time), where the trace has their time. None without a trace, the program's traffic
+    (traces before session 31 have none) or a peak."""
     cats = profile.get("by_category_s")
     if "error" in profile or not cats or not peak or "traffic" not in profile:
         return None
@@ -422,6 +427,18 @@ def kernel_floor(profile: dict, flops: float, peak: dict | None) -> dict | None:
         out["program_bytes"] = moved
         out["program_s"] = out["matmul_s"] + out["attention_s"] + moved / peak["hbm"]
         out["program_mfu"] = flops / out["program_s"] / peak["bf16"]
+    if least_bytes:
+        library_s = out["matmul_s"] + out["attention_s"]
+        out["least_bytes"] = least_bytes
+        out["least_s"] = library_s + least_bytes / peak["hbm"]
+        out["least_mfu"] = flops / out["least_s"] / peak["bf16"]
+        opt_s = sum(b["s"] for b in profile.get("by_source", []) if OPTIMIZER_SOURCE in b["source"])
+        if opt and opt_s > 0:
+            # A card's streaming kernels reach less than its datasheet bandwidth; the optimizer's
+            # (one pass over every weight, nothing to wait on but memory) say how much less.
+            out["optimizer_tbs"] = sum(opt) / opt_s / 1e12
+            out["least_measured_s"] = library_s + least_bytes / min(sum(opt) / opt_s, peak["hbm"])
+            out["least_measured_mfu"] = flops / out["least_measured_s"] / peak["bf16"]
     return out
 
 
@@ -439,6 +456,13 @@ def kernel_floor_line(floor: dict) -> str:
         line += (f"; this compiled program's floor, every other kernel at the card's bandwidth on the "
                  f"{floor['program_bytes'] / 1e9:.1f} GB it moves: {floor['program_s'] * 1e3:.2f} ms, at most "
                  f"{100 * floor['program_mfu']:.1f}% MFU")
+    if floor.get("least_s"):
+        line += (f"; any program on these library kernels: they as they ran + the {floor['least_bytes'] / 1e9:.1f} GB "
+                 f"the rest must move at the least (each op reading its inputs and writing its outputs once) "
+                 f"at the card's bandwidth: {floor['least_s'] * 1e3:.2f} ms, at most {100 * floor['least_mfu']:.1f}% MFU")
+        if floor.get("least_measured_s"):
+            line += (f"; at the {floor['optimizer_tbs']:.2f} TB/s the optimizer's kernels reached: "
+                     f"{floor['least_measured_s'] * 1e3:.2f} ms, at most {100 * floor['least_measured_mfu']:.1f}% MFU")
     return line
 
 

@@ -219,6 +219,43 @@ def verifier_work(cfg, prefix: int, suffix: int, *, groups: int, k: int, formula
     return {"flops": float(flops), "bytes": float(nbytes), "tokens": int(tokens)}
 
 
+def elementwise_bytes(cfg, prefix: int, suffix: int, *, groups: int, k: int, trainable: int) -> dict:
+    """The least HBM bytes the grouped training step's work outside its matmuls and attention must
+    move, when those are library kernels (cuBLAS, cuDNN) that read their operands from and write
+    their results to memory: each remaining op reads its inputs once and writes its outputs once,
+    with every fusion that could be made made (a residual add inside its norm, SwiGLU in one pass,
+    Adam in one pass). Per token and layer, E the compute dtype's bytes:
+    - each residual add + norm: forward reads the two summands, writes the sum and the normed value
+      (4 E D); backward reads the saved sum, the normed value's cotangent and the residual's, writes
+      the residual's (4 E D);
+    - RoPE on q and k: read and write forward, the same backward (4 E (H + KV) hd);
+    - SwiGLU: forward reads gate and up, writes their product (3 E F); backward reads those three
+      and writes the gate's and up's cotangents (5 E F); the ViT's GELU: 2 E F forward, 3 E F back;
+    - Adam, per trainable parameter: the weight and both moments read and written (6 P), the
+      gradient read (E), and the compute-dtype copy the matmuls read written (E, when P != E).
+    Left out, so this is a lower bound: the last decoder layer's work on the rows' final tokens,
+    the embedding, projector and loss, the norms' scale gradients, the softmax inside a fused
+    attention. A frozen ViT (under LoRA) runs its forward only; adapters add nothing here (their
+    sum into the frozen product can be a GEMM's own accumulate). Returns bytes by part and total."""
+    e = 2 if cfg.dtype == "bfloat16" else 4
+    p_item = 2 if cfg.param_dtype == "bfloat16" else 4
+    d, v = cfg.decoder, cfg.vit
+    tokens = groups * (prefix + k * suffix)  # the joint pass: each group's prefix, then its K rows
+    norm, rope_kv = 8 * e * d.width, 4 * e * d.num_kv_heads * d.hd
+    layer = 2 * norm + 4 * e * (d.num_heads + d.num_kv_heads) * d.hd + 8 * e * d.mlp_dim
+    # The last layer runs its first norm and k, v on every token; its queries, MLP and second norm
+    # only on the rows' final tokens (left out).
+    decoder = tokens * ((d.num_layers - 1) * layer + norm + rope_kv)
+    vit_tokens = groups * (v.num_patches + 1)
+    trained = cfg.lora is None
+    vit_layer = (2 * norm // d.width * v.width + 5 * e * v.mlp_dim) if trained else \
+        (2 * 4 * e * v.width + 2 * e * v.mlp_dim)
+    vit = vit_tokens * v.num_used_layers * vit_layer
+    optimizer = trainable * (6 * p_item + e + (e if p_item != e else 0))
+    return {"decoder": int(decoder), "vit": int(vit), "optimizer": int(optimizer),
+            "total": int(decoder + vit + optimizer)}
+
+
 def floor_s(flops: float, nbytes: float, peak: dict | None, unit: str) -> float | None:
     if peak is None:
         return None
@@ -945,7 +982,9 @@ def rows_train(jobs_out, peak) -> list[dict]:
             from experiments.bench_profile import lines as profile_lines
 
             note += "; " + " ".join(profile_lines(r["profile"]))
-            floor = kernel_floor(r["profile"], w["flops"], peak)
+            least = (elementwise_bytes(cfg, r["prefix_tokens"], r["suffix_tokens"], groups=r["groups"], k=r["k"],
+                                       trainable=r["trainable"])["total"] if form == "shared" else None)
+            floor = kernel_floor(r["profile"], w["flops"], peak, least)
             if floor:
                 note += "; " + kernel_floor_line(floor)
         others = ([(r["previous"]["what"], r["previous"])] if r.get("previous") else []) \

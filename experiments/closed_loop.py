@@ -201,13 +201,15 @@ def run_task(task: str, cfg: EvalConfig, policy, make_score) -> dict:
         selector = make_selector(name, policy, score_fn, policy.stats, cfg, env)
         needs_state = getattr(selector, "needs_env_state", False)
 
-        def select_and_step(key, state, selector=selector, needs_state=needs_state):
-            # One compiled control step: render, observe, select, step (one dispatch per step).
+        def select_action(key, state, selector=selector, needs_state=needs_state):
+            """Render, observe, select: the action [B, 7] for `state`'s envs."""
             obs = {"image": env.render(state), "state": env.observation(state)}
-            return env.step(state, selector.select(key, obs, instr, *((state,) if needs_state else ())))
+            return selector.select(key, obs, instr, *((state,) if needs_state else ()))
 
-        control = physics_jit(lambda key, state, weights, step=select_and_step: as_arguments(bounds, weights, step,
-                                                                                             key, state))
+        # Two programs a control step: the selector's, and the physics step, compiled once per task
+        # and shared by every selector (about a minute of compiling on a CPU; it was once per selector
+        # while the two were one program). physics_jit for the selector's too: the oracle steps copies.
+        act = physics_jit(lambda key, state, weights, fn=select_action: as_arguments(bounds, weights, fn, key, state))
 
         # The same starts for every selector; each task its own (most share the source's xy range,
         # and pooled intervals count the tasks' episodes as independent).
@@ -216,7 +218,7 @@ def run_task(task: str, cfg: EvalConfig, policy, make_score) -> dict:
         key = jax.random.fold_in(task_key, 1)
         horizon = env.config.max_episode_steps if cfg.horizon is None else cfg.horizon
         for t in range(horizon):
-            state = control(jax.random.fold_in(key, t), state, weights)
+            state = env.jit.step(state, act(jax.random.fold_in(key, t), state, weights))
         success = np.asarray(env.jit.success(state))
         k = int(success.sum())
         out[name] = {"episodes": cfg.envs, "successes": k, "success_rate": k / cfg.envs,

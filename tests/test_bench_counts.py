@@ -299,6 +299,56 @@ def test_kernel_floor_keeps_the_steps_matmul_attention_and_optimizer_kernels():
     assert "its bytes are not counted" in kernel_floor_line(kernel_floor(elsewhere, 24.71e12, PEAKS["h100"]))
 
 
+def test_least_elementwise_bytes_by_hand():
+    """`elementwise_bytes`, the least the grouped step moves outside its matmuls and attention, on
+    the tiny shapes by hand (G = 2, K = 8, prefix 10, suffix 3: 2 (10 + 8 * 3) = 68 decoder tokens;
+    hd 16; ViT 2 * (16 + 1) = 34 tokens, 1 block run of its 2). bf16 compute, fp32 weights:
+    a full layer 2 norms * 8 * 2 * 64 + RoPE 4 * 2 * (4 + 2) * 16 + SwiGLU 8 * 2 * 128 = 4,864 B a
+    token; the last layer's norm and k's RoPE 1,024 + 256; a trained ViT block 2 * 8 * 2 * 64 +
+    5 * 2 * 128 = 3,328; Adam 6 * 4 + 2 + 2 = 28 a parameter. A frozen ViT (LoRA): forward only,
+    2 * 4 * 2 * 64 + 2 * 2 * 128 = 1,536; bf16 adapters, no copy: 6 * 2 + 2 = 14."""
+    import dataclasses
+
+    from experiments.bench_suite import elementwise_bytes
+
+    cfg = verifier_preset("tiny", dtype="bfloat16", param_dtype="float32")
+    got = elementwise_bytes(cfg, 10, 3, groups=2, k=8, trainable=1000)
+    assert got == {"decoder": 68 * (4864 + 1024 + 256), "vit": 34 * 3328, "optimizer": 28 * 1000,
+                   "total": 68 * 6144 + 34 * 3328 + 28 * 1000}
+    lora = dataclasses.replace(cfg, lora=LoRAConfig(8, 16), param_dtype="bfloat16")
+    got = elementwise_bytes(lora, 10, 3, groups=2, k=8, trainable=1000)
+    assert got["decoder"] == 68 * 6144 and got["vit"] == 34 * 1536 and got["optimizer"] == 14 * 1000
+    # The `1b` row's (263 + 8 * 33 tokens a group, 1,118,995,713 weights): 47.85 GB, the figure
+    # BENCHMARKS.md's floor for that step rests on.
+    big = elementwise_bytes(verifier_preset("1b", dtype="bfloat16", param_dtype="float32"), 263, 33, groups=8, k=8,
+                            trainable=1_118_995_713)
+    assert abs(big["total"] / 1e9 - 47.850) < 1e-3 and big["optimizer"] == 28 * 1_118_995_713
+
+
+def test_library_kernel_floor_adds_the_least_bytes_at_the_cards_and_the_optimizers_bandwidth():
+    """`kernel_floor` with the least elementwise bytes, by hand on session 36's `1b` trace: matmuls
+    32.60 + attention 10.48 ms + 47.85 GB / 3.35 TB/s (14.284 ms) = 57.364 ms, 24.71 TFLOP at
+    989 TFLOP/s in it 43.55%; the optimizer's 29.34 GB in 9.84 ms is 2.982 TB/s, at which the bytes
+    take 16.048 ms: 59.128 ms, 42.25%. A trace without the optimizer's time gives the first only."""
+    from experiments.bench_profile import kernel_floor, kernel_floor_line
+    from experiments.bench_suite import PEAKS
+
+    profile = {"by_category_s": {"matmul": 32.60e-3, "other": 24.73e-3, "attention": 10.48e-3},
+               "by_source": [{"source": "jit(step)/add at update.py:42", "s": 9.84e-3, "kernels": 387},
+                             {"source": "jvp()/mul at decoder.py:470", "s": 1.92e-3, "kernels": 43}],
+               "traffic": {"fusion_top": [{"source": "jit(step)/add at update.py:42", "bytes": 29.34e9, "kernels": 387}]}}
+    floor = kernel_floor(profile, 24.71e12, PEAKS["h100"], 47.85e9)
+    assert abs(floor["least_s"] - 57.364e-3) < 2e-6 and abs(floor["least_mfu"] - 0.4355) < 5e-4
+    assert abs(floor["optimizer_tbs"] - 2.982) < 1e-3
+    assert abs(floor["least_measured_s"] - 59.128e-3) < 2e-6 and abs(floor["least_measured_mfu"] - 0.4225) < 5e-4
+    line = kernel_floor_line(floor)
+    assert "47.9 GB the rest must move at the least" in line and "57.36 ms, at most 43.6% MFU" in line
+    assert "at the 2.98 TB/s the optimizer's kernels reached: 59.13 ms, at most 42.3% MFU" in line
+    untimed = kernel_floor({**profile, "by_source": []}, 24.71e12, PEAKS["h100"], 47.85e9)
+    assert "least_measured_s" not in untimed and "reached" not in kernel_floor_line(untimed)
+    assert "least_s" not in kernel_floor(profile, 24.71e12, PEAKS["h100"])
+
+
 def test_hlo_traffic_counts_each_kernels_bytes_by_kind(tmp_path, capsys):
     """The bytes each kernel of a compiled program moves, by hand on a small entry computation: a
     fusion's result plus its operands, a parameter it only slices as the slices; cuBLAS calls and

@@ -26,6 +26,9 @@ def test_score_call_in_bf16_checks_against_fp32_and_full_sequences(tmp_path, mon
     taken, refused = (r["xla_variants"][k] for k in ('{"xla_gpu_dot_merger_threshold_mb": 0}', '{"xla_gpu_no_such_flag": 1}'))
     # Side timings at the candidate count and the largest batch, here both 8 (one compile each).
     assert sorted(taken) == ["8"] and all(t["passed"] and t["median_ms"] > 0 for t in taken.values())
+    # ... the variant held to what bf16 rounding costs on these weights, the layouts to LAYOUT_TOLERANCE.
+    assert taken["8"]["tolerance"] >= bench_latency.LAYOUT_TOLERANCE["bfloat16"] > 0
+    assert all(t["tolerance"] == bench_latency.LAYOUT_TOLERANCE["bfloat16"] for t in r["two_pass"].values())
     assert all("No such compile option" in t["error"] for t in refused.values()) and r["check"]["xla_variants_passed"]
     lines = bench_latency.variant_lines(r, 8)
     assert len(lines) == 2 and "relative" in lines[0] and "refused or failed" in lines[1]
@@ -80,3 +83,16 @@ def test_the_scoring_trace_reads_the_compiled_programs_own_hlo():
     text = scoring_hlo(scorer, call)
     assert text.startswith("HloModule") and hlo_traffic(text)
     assert scoring_hlo(scorer, call[:2]) is None  # a call it cannot lower
+
+
+def test_an_xla_variant_may_move_rewards_as_much_as_bf16_rounding_does():
+    """`variant_tolerance` by hand: session 37's H100 call, bf16 moving the rewards by 7.8e-2 of up
+    to 1.68: (4 * 0.078 + 1e-4 * 1.68) / 1.68 = 0.18581, which the dot merger off (5.7e-2) is inside;
+    fp32, or no fp32 yardstick, or rounding too small to matter: `LAYOUT_TOLERANCE`."""
+    from experiments.bench_latency import LAYOUT_TOLERANCE, variant_tolerance
+
+    assert abs(variant_tolerance("bfloat16", 0.078, 1.68) - 0.18581) < 1e-5
+    assert variant_tolerance("float32", 0.078, 1.68) == LAYOUT_TOLERANCE["float32"]
+    assert variant_tolerance("bfloat16", None, 1.68) == LAYOUT_TOLERANCE["bfloat16"]
+    assert variant_tolerance("bfloat16", 1e-4, 1.0) == LAYOUT_TOLERANCE["bfloat16"]
+    assert variant_tolerance("bfloat16", 0.078, 0.0) == LAYOUT_TOLERANCE["bfloat16"]

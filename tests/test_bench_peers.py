@@ -8,9 +8,14 @@ import math
 
 import pytest
 
-pytest.importorskip("torch")
-pytest.importorskip("transformers")
-pytest.importorskip("peft")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def hf_libraries():
+    """Imported when this module's tests run, not when every worker collects it (as in
+    tests/test_convert_llava.py)."""
+    for name in ("torch", "transformers", "peft"):
+        pytest.importorskip(name)
 
 
 def peer(tmp_path, *args) -> dict:

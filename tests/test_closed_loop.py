@@ -217,7 +217,7 @@ def test_run_task_steps_every_selector_from_the_same_starts_and_counts_the_last_
             nudge = 1e-9 * self.weights(jnp.ones((1, 72))).sum()  # its weights in the step; far below atol
             return jnp.repeat((act(obs["image"], obs["state"]) + nudge)[:, None], n, axis=1)
 
-    # The compiled control steps' programs, as lowered at their first call.
+    # The selectors' compiled programs (the physics step is the env's own), as lowered at their first call.
     texts, real_jit = [], sim_env.physics_jit
 
     def recording_jit(fn, **kw):

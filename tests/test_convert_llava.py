@@ -13,10 +13,17 @@ import shutil
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
-transformers = pytest.importorskip("transformers")
-peft = pytest.importorskip("peft")
-tokenizers = pytest.importorskip("tokenizers")
+torch = transformers = peft = tokenizers = None
+
+
+@pytest.fixture(scope="module", autouse=True)
+def hf_libraries():
+    """The HF stack, imported when this module's tests run rather than at collection: every pytest
+    worker collects every module, and these take ~6 s to import (tests/conftest.py keeps this module
+    in one worker)."""
+    global torch, transformers, peft, tokenizers
+    torch, transformers, peft, tokenizers = (pytest.importorskip(m) for m in ("torch", "transformers", "peft",
+                                                                              "tokenizers"))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
