@@ -241,15 +241,15 @@ def elementwise_bytes(cfg, prefix: int, suffix: int, *, groups: int, k: int, tra
     p_item = 2 if cfg.param_dtype == "bfloat16" else 4
     d, v = cfg.decoder, cfg.vit
     tokens = groups * (prefix + k * suffix)  # the joint pass: each group's prefix, then its K rows
-    norm, rope_kv = 8 * e * d.width, 4 * e * d.num_kv_heads * d.hd
+    per_norm = 8 * e  # a value's bytes through one residual add + norm, forward and backward
+    norm, rope_kv = per_norm * d.width, 4 * e * d.num_kv_heads * d.hd
     layer = 2 * norm + 4 * e * (d.num_heads + d.num_kv_heads) * d.hd + 8 * e * d.mlp_dim
     # The last layer runs its first norm and k, v on every token; its queries, MLP and second norm
     # only on the rows' final tokens (left out).
     decoder = tokens * ((d.num_layers - 1) * layer + norm + rope_kv)
     vit_tokens = groups * (v.num_patches + 1)
     trained = cfg.lora is None
-    vit_layer = (2 * norm // d.width * v.width + 5 * e * v.mlp_dim) if trained else \
-        (2 * 4 * e * v.width + 2 * e * v.mlp_dim)
+    vit_layer = (2 * per_norm * v.width + 5 * e * v.mlp_dim) if trained else (2 * 4 * e * v.width + 2 * e * v.mlp_dim)
     vit = vit_tokens * v.num_used_layers * vit_layer
     optimizer = trainable * (6 * p_item + e + (e if p_item != e else 0))
     return {"decoder": int(decoder), "vit": int(vit), "optimizer": int(optimizer),

@@ -9,7 +9,6 @@ import math
 import pytest
 
 
-
 @pytest.fixture(scope="module", autouse=True)
 def hf_libraries():
     """Imported when this module's tests run, not when every worker collects it (as in
