@@ -392,6 +392,36 @@ def lines(profile: dict, what: str = "the step") -> list[str]:
     return out + host
 
 
+def steady(short: dict, long: dict) -> dict | None:
+    """A step's kernels in a long run's steady state, from two traces of the same step, `short`
+    and `long` (`device_profile`s of n1 < n2 calls): each per-call figure as the slope
+    (n2 x_long - n1 x_short) / (n2 - n1), so what a trace's first call pays once (a device gone
+    idle before it, slower at first) drops out, as `bench_train.steady_state` takes it out of the
+    step's time. Busy, span, the kernels by kind and by source (sources in both); `short`'s bytes
+    (`traffic`, the same program). None if either trace failed or they are not n1 < n2."""
+    if "error" in short or "error" in long or long.get("calls", 0) <= short.get("calls", 0):
+        return None
+    n1, n2 = short["calls"], long["calls"]
+    slope = lambda a, b: (n2 * b - n1 * a) / (n2 - n1)  # noqa: E731
+    cats = {k: slope(short["by_category_s"].get(k, 0.0), v) for k, v in long["by_category_s"].items()}
+    first = {b["source"]: b["s"] for b in short.get("by_source", [])}
+    out = {"calls": [n1, n2], "busy_s": slope(short["busy_s"], long["busy_s"]),
+           "span_s": slope(short["span_s"], long["span_s"]), "by_category_s": cats,
+           "by_source": [{"source": b["source"], "s": slope(first[b["source"]], b["s"])}
+                         for b in long.get("by_source", []) if b["source"] in first]}
+    if "traffic" in short:
+        out["traffic"] = short["traffic"]
+    return out
+
+
+def steady_line(st: dict) -> str:
+    """`steady`'s figures as a note line for bench.md."""
+    cats = ", ".join(f"{k} {v * 1e3:.2f} ms" for k, v in sorted(st["by_category_s"].items(), key=lambda kv: -kv[1]))
+    return (f"the step traced again for {st['calls'][1]} calls: in a long run's steady state (the slope between "
+            f"the traces of {st['calls'][0]} and {st['calls'][1]}) kernels busy {st['busy_s'] * 1e3:.2f} ms a step, "
+            f"span {st['span_s'] * 1e3:.2f} ms; by kind: {cats}")
+
+
 # Where XLA roots the fused optimizer update of a train step: optax's `apply_updates`
 # (optax/_src/update.py), which the traffic's fusion sources name by file and line.
 OPTIMIZER_SOURCE = "update.py:"

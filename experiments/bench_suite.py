@@ -428,19 +428,26 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
         out["attention_check"] = {"einsum_loss": want, "loss": got, "rel": abs(got - want) / abs(want)}
         del ref
     del parts, model
-    traced = {}
-    after = (lambda one, compiled: traced.update(device_profile(one, hlo_text=compiled.as_text(), hlo_path=hlo_path))
-             ) if profile else None
+    traced, traced_long = {}, {}
+
+    def after(one, compiled):
+        text = compiled.as_text()
+        traced.update(device_profile(one, hlo_text=text, hlo_path=hlo_path))
+        # And again for more calls: the slope between the two is a long run's step, kernel by
+        # kernel (`bench_profile.steady`), which the floors below are measured on.
+        traced_long.update(device_profile(one, calls=LONG_TRACE_CALLS, hlo_text=text))
     # The grouped step's time split into a long run's step and a cost paid once a timed run, then
     # the training loops: 8 * steps more of it (2 * steps, then 2 * steps for each of 3 loops),
     # about 2 s for `1b` and 12 s for llava-7b on an H100 (the per-pair 7B step's would be 85 s).
     losses, timing = [], ({} if mode == "grouped" else None)
-    dt, flops, loss, compile_s = bench_train.time_step(step, state, batch, sz["steps"], after=after, losses=losses,
-                                                       timing=timing)
+    dt, flops, loss, compile_s = bench_train.time_step(step, state, batch, sz["steps"], after=after if profile else None,
+                                                       losses=losses, timing=timing)
     if timing:
         out["timing"] = timing
     if traced:
         out["profile"] = traced
+    if traced_long:
+        out["profile_long"] = {k: v for k, v in traced_long.items() if k not in ("traffic", "top", "host")}
     comps = g * k * (k - 1) // 2 if mode == "grouped" else g * k // 2
     out.update(step_s=dt, comparisons=comps, comparisons_per_s=comps / dt, xla_flops=flops, loss=loss,
                losses=losses, compile_s=compile_s)
@@ -480,6 +487,7 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
     return out
 
 
+LONG_TRACE_CALLS = 9  # a grouped step's second trace; its slope against the 3-call one is a long run's step
 LOSS_TOLERANCE = 1e-2  # a step variant's losses against the row's, relative: bf16 rounding moves ~1e-3
 
 
@@ -978,7 +986,7 @@ def rows_train(jobs_out, peak) -> list[dict]:
                 shown.append(f"{impl} {_seconds(a['seconds'])}{verdict}")
             note += "; decoder attention alone, forward + backward over all layers: " + ", ".join(shown)
         if r.get("profile"):
-            from experiments.bench_profile import kernel_floor, kernel_floor_line
+            from experiments.bench_profile import kernel_floor, kernel_floor_line, steady, steady_line
             from experiments.bench_profile import lines as profile_lines
 
             note += "; " + " ".join(profile_lines(r["profile"]))
@@ -987,6 +995,12 @@ def rows_train(jobs_out, peak) -> list[dict]:
             floor = kernel_floor(r["profile"], w["flops"], peak, least)
             if floor:
                 note += "; " + kernel_floor_line(floor)
+            st = steady(r["profile"], r["profile_long"]) if r.get("profile_long") else None
+            if st:
+                note += "; " + steady_line(st)
+                floor = kernel_floor(st, w["flops"], peak, least)
+                if floor:
+                    note += "; from these, " + kernel_floor_line(floor)
         others = ([(r["previous"]["what"], r["previous"])] if r.get("previous") else []) \
             + [(f"compiled with {json.dumps(v['options'])}", v) for v in r.get("variants", [])] \
             + ([("with rmjax.train's optimizer (clip to 0.3, then AdamW)", r["fit_optimizer"])]

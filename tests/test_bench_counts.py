@@ -349,6 +349,37 @@ def test_library_kernel_floor_adds_the_least_bytes_at_the_cards_and_the_optimize
     assert "least_s" not in kernel_floor(profile, 24.71e12, PEAKS["h100"])
 
 
+def test_a_long_runs_kernels_are_the_slope_between_two_traces():
+    """`steady`, by hand: traces of 3 and 9 calls, busy 67.93 and 64.00 ms a call, give a step of a
+    long run (9 * 64.00 - 3 * 67.93) / 6 = 62.035 ms busy; matmul (9 * 31.0 - 3 * 32.55) / 6 = 30.225,
+    attention 9.775, the optimizer's source 9.33 ms. The floors then come from those: 40.0 ms of
+    library kernels + 47.85 GB at 3.35 TB/s = 54.284 ms (46.0%); the optimizer's 29.34 GB in 9.33 ms
+    is 3.145 TB/s, at which 55.216 ms (45.3%). A failed trace, or traces not in order, give none."""
+    from experiments.bench_profile import kernel_floor, steady, steady_line
+    from experiments.bench_suite import PEAKS
+
+    opt = "jit(step)/add at update.py:42"
+    short = {"calls": 3, "busy_s": 67.93e-3, "span_s": 75.15e-3,
+             "by_category_s": {"matmul": 32.55e-3, "other": 24.73e-3, "attention": 10.45e-3},
+             "by_source": [{"source": opt, "s": 9.84e-3, "kernels": 387}, {"source": "only here", "s": 1e-3}],
+             "traffic": {"fusion_top": [{"source": opt, "bytes": 29.34e9, "kernels": 387}]}}
+    long = {"calls": 9, "busy_s": 64.0e-3, "span_s": 66.0e-3,
+            "by_category_s": {"matmul": 31.0e-3, "other": 23.5e-3, "attention": 10.0e-3, "copy": 0.6e-3},
+            "by_source": [{"source": opt, "s": 9.5e-3, "kernels": 387}]}
+    st = steady(short, long)
+    assert st["calls"] == [3, 9] and abs(st["busy_s"] - 62.035e-3) < 1e-9 and abs(st["span_s"] - 61.425e-3) < 1e-9
+    assert abs(st["by_category_s"]["matmul"] - 30.225e-3) < 1e-9 and abs(st["by_category_s"]["attention"] - 9.775e-3) < 1e-9
+    assert abs(st["by_category_s"]["copy"] - 0.9e-3) < 1e-9  # none in the short trace: 9 * 0.6 / 6
+    assert [b["source"] for b in st["by_source"]] == [opt] and abs(st["by_source"][0]["s"] - 9.33e-3) < 1e-9
+    assert st["traffic"] is short["traffic"]
+    assert "traced again for 9 calls" in steady_line(st) and "busy 62.04 ms a step" in steady_line(st)
+    floor = kernel_floor(st, 24.71e12, PEAKS["h100"], 47.85e9)
+    assert abs(floor["least_s"] - 54.2836e-3) < 2e-6 and abs(floor["least_mfu"] - 0.4603) < 5e-4
+    assert abs(floor["optimizer_tbs"] - 3.1447) < 1e-3 and abs(floor["least_measured_mfu"] - 0.4525) < 5e-4
+    assert steady({"error": "no kernels"}, long) is None and steady(short, {"error": "x"}) is None
+    assert steady(long, short) is None
+
+
 def test_hlo_traffic_counts_each_kernels_bytes_by_kind(tmp_path, capsys):
     """The bytes each kernel of a compiled program moves, by hand on a small entry computation: a
     fusion's result plus its operands, a parameter it only slices as the slices; cuBLAS calls and
@@ -763,6 +794,7 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
     assert grouped["gemm"] and grouped["gemm_separate"] and grouped["trainable"] < grouped["params"]
     # The step's device trace ran (3 more steps after the timing); a CPU trace has no GPU kernels.
     assert "no device kernels" in grouped["profile"]["error"] and "profile" not in rows[1]
+    assert "no device kernels" in grouped["profile_long"]["error"] and "profile_long" not in rows[1]
     # The step as compiled before the barrier, from the same weights: the same losses at those weights
     # and after one update (and, at this size, after every step).
     before = grouped["previous"]
