@@ -400,7 +400,8 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
                on_update=None) -> dict:
     """One train row's measurements: the step's time (grouped: also `bench_train.steady_state`'s
     split of it; and, with `attribute`, its parts and its
-    Linear matmuls timed alone; with `profile`, a device trace of 3 more steps, the step's optimized
+    Linear matmuls timed alone; with `profile`, a device trace of 3 more steps, then one of
+    `LONG_TRACE_CALLS` (`profile_long`: the two give a long run's kernels), the step's optimized
     HLO kept gzipped at `hlo_path`; with `previous`, the grouped einsum step as compiled before
     session 31, for each of `variants` (XLA options) the grouped step compiled with them, and for a
     fused attention, for each of `packs`, the grouped step with that many rows a query sequence
@@ -434,8 +435,9 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
         text = compiled.as_text()
         traced.update(device_profile(one, hlo_text=text, hlo_path=hlo_path))
         # And again for more calls: the slope between the two is a long run's step, kernel by
-        # kernel (`bench_profile.steady`), which the floors below are measured on.
+        # kernel (`bench_profile.steady`); the row's note builds its floors on that as well.
         traced_long.update(device_profile(one, calls=LONG_TRACE_CALLS, hlo_text=text))
+
     # The grouped step's time split into a long run's step and a cost paid once a timed run, then
     # the training loops: 8 * steps more of it (2 * steps, then 2 * steps for each of 3 loops),
     # about 2 s for `1b` and 12 s for llava-7b on an H100 (the per-pair 7B step's would be 85 s).

@@ -47,14 +47,15 @@ MJX_MODULES = ("test_sim_env", "test_sim_oracle", "test_sim_expert", "test_sim_e
 # Likewise the modules that run PyTorch and transformers: importing them takes ~12 s a process here.
 TORCH_MODULES = ("test_convert_llava", "test_bench_peers")
 # Units are handed out in collection order as workers free up; the longest first keeps the two
-# workers finishing together (longest-processing-time order, by the summed test times of `bash
-# .ci/run` in a clone with ../shared beside it on this 2-core machine, 2026-12-24, session 34: mjx
-# with test_closed_loop 256 s, test_train 254 (about 12 s without the Bridge set), test_bench_counts
-# 195, test_verifier_model 141, torch 93, test_preferences 92, test_policy_train 71,
-# test_verifier_report 67, test_bound 47, test_bench_latency 47, ...).
-LONGEST_FIRST = ("mjx", "test_train", "test_bench_counts", "test_verifier_model", "torch", "test_preferences",
+# workers finishing together (longest-processing-time order, by the summed test times of a full
+# `pytest -n 2 --dist loadgroup tests --durations=0` with ../shared beside the checkout on this
+# 2-core machine, 2026-12-25, session 37: test_train 227 s, test_bench_counts 148, mjx 130 (since the
+# closed loop stopped compiling a physics step per selector), test_verifier_model 112,
+# test_preferences 84, torch 75, test_policy_train 71, test_verifier_report 63, test_bound 39,
+# test_bench_latency 38, ...).
+LONGEST_FIRST = ("test_train", "test_bench_counts", "mjx", "test_verifier_model", "test_preferences", "torch",
                  "test_policy_train", "test_verifier_report", "test_bound", "test_bench_latency", "test_cpu_linalg",
-                 "test_data_scaling")
+                 "test_bridge_debug", "test_data_scaling")
 
 
 def _module(item) -> str:
