@@ -798,25 +798,25 @@ def main(argv=None) -> int:
         print("verifier host time: " + json.dumps(result["host"]), file=sys.stderr)
         save()
 
-        def beside(before, times: dict, name: str, refusals: bool = False) -> bool:
+        def beside(before, times: dict, name: str, xla_variant: bool = False) -> bool:
             """`before` timed at the side batches into `times`, its rewards held to the joint pass's
-            (a layout within `LAYOUT_TOLERANCE`; with `refusals`, an XLA variant, within
-            `variant_tolerance`): whether all agree. Only running out of memory is recorded, or with
-            `refusals` any error (an XLA option this XLA does not take); anything else is a bug."""
+            (a layout within `LAYOUT_TOLERANCE`; an `xla_variant` within
+            `variant_tolerance`): whether all agree. Only running out of memory is recorded, or for
+            an `xla_variant` any error (an option this XLA does not take); anything else is a bug."""
             for b in side_batches:
                 tokens = candidate_tokens(b)
                 call = (v_image_dev, prompt_dev, tokens)
                 try:
                     r = measure(lambda: jax.block_until_ready(before(*call)), args.repeats)
                 except Exception as e:  # noqa: BLE001
-                    if not (refusals or is_oom(e)):
+                    if not (xla_variant or is_oom(e)):
                         raise
                     times[str(b)] = {"error": oom_message(e) if is_oom(e) else f"{type(e).__name__}: {str(e)[:300]}"}
                     continue
                 joint, other = (np.asarray(f(*call), np.float64) for f in (scorers.shared, before))
                 scale = float(np.abs(joint).max())
                 rel = float(np.abs(other - joint).max() / max(scale, 1e-30))
-                tol = variant_tolerance(dtype, rounding, scale) if refusals else LAYOUT_TOLERANCE[dtype]
+                tol = variant_tolerance(dtype, rounding, scale) if xla_variant else LAYOUT_TOLERANCE[dtype]
                 times[str(b)] = {"median_ms": r["median_ms"], "rel_diff_vs_joint": rel, "tolerance": tol,
                                  "passed": rel <= tol}
                 print(f"verifier {name} batch {b}: " + json.dumps(times[str(b)]), file=sys.stderr)
@@ -824,13 +824,13 @@ def main(argv=None) -> int:
 
         # The layouts scoring ran before (PREVIOUS_LAYOUTS), and the joint pass under other XLA
         # options (--xla-variant), each timed beside the joint pass.
-        # (check key, function, its times, its name in the log, whether an error is a result)
+        # (check key, function, its times, its name in the log, whether it is an XLA variant)
         others = [(key, getattr(scorers, attr), result.setdefault(key, {}), key, False)
                   for key, (attr, _) in (PREVIOUS_LAYOUTS.items() if args.previous_layouts else ())]
         others += [("xla_variants", fn, result.setdefault("xla_variants", {}).setdefault(v, {}), v, True)
                    for v, fn in scorers.variants.items()]
-        for key, before, times, name, refusals in others:
-            agrees = beside(before, times, name, refusals)
+        for key, before, times, name, xla_variant in others:
+            agrees = beside(before, times, name, xla_variant)
             result["check"][f"{key}_passed"] = result["check"].get(f"{key}_passed", True) and agrees
             result["check"]["passed"] = result["check"]["passed"] and agrees
             save()

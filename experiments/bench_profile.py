@@ -303,10 +303,11 @@ def device_events(data) -> list[tuple[str, float, float]]:
 
 
 def device_profile(run_one: Callable[[], object], calls: int = 3, hlo_text: str | None = None,
-                   hlo_path: str | None = None) -> dict:
+                   hlo_path: str | None = None, traffic: bool = True) -> dict:
     """`summarize` of `calls` calls of `run_one` (compiled and warm already; each call's result is
     waited for before the trace stops), its top kernels named from `hlo_text`, the program's
-    optimized HLO, where given, with that program's bytes by kernel kind (`hlo_traffic`); the text
+    optimized HLO, where given, with that program's bytes by kernel kind (`hlo_traffic`; not with
+    `traffic` False, for a second trace of a program whose bytes are already counted); the text
     is also kept, gzipped, at `hlo_path` if given (a GPU's optimized program cannot be had on the
     CPU machine where its trace is read). A profiler that
     fails (no CUPTI, say) gives {"error": ...}: the figures timed before it must not be lost to a
@@ -316,7 +317,7 @@ def device_profile(run_one: Callable[[], object], calls: int = 3, hlo_text: str 
             atomic_write_bytes(hlo_path, gzip.compress(hlo_text.encode(), 6))
         sources = hlo_sources(hlo_text) if hlo_text else None
         out = _traced(run_one, calls, sources)
-        if hlo_text:
+        if hlo_text and traffic:
             out["traffic"] = traffic_summary(hlo_traffic(hlo_text, sources))
         return out
     except Exception as e:  # noqa: BLE001
@@ -445,29 +446,29 @@ def kernel_floor(profile: dict, flops: float, peak: dict | None, least_bytes: fl
     cats = profile.get("by_category_s")
     if "error" in profile or not cats or not peak or "traffic" not in profile:
         return None
-    opt = [t["bytes"] for t in profile["traffic"].get("fusion_top", []) if OPTIMIZER_SOURCE in t["source"]]
+    opt_bytes = sum(t["bytes"] for t in profile["traffic"].get("fusion_top", []) if OPTIMIZER_SOURCE in t["source"])
     out = {"matmul_s": cats.get("matmul", 0.0), "attention_s": cats.get("attention", 0.0),
-           "optimizer_bytes": sum(opt), "optimizer_s": sum(opt) / peak["hbm"], "optimizer_found": bool(opt)}
-    out["seconds"] = out["matmul_s"] + out["attention_s"] + out["optimizer_s"]
+           "optimizer_bytes": opt_bytes, "optimizer_s": opt_bytes / peak["hbm"], "optimizer_found": bool(opt_bytes)}
+    library_s = out["matmul_s"] + out["attention_s"]
+    out["seconds"] = library_s + out["optimizer_s"]
     out["mfu"] = flops / out["seconds"] / peak["bf16"]
     # The floor of this compiled program rather than of the step: every kernel but the matmuls and
     # the attention at full bandwidth on the bytes it moves, the optimizer's among them.
     moved = sum(b for kind, b in profile["traffic"].get("bytes", {}).items() if kind not in ("matmul", "attention"))
     if moved:
         out["program_bytes"] = moved
-        out["program_s"] = out["matmul_s"] + out["attention_s"] + moved / peak["hbm"]
+        out["program_s"] = library_s + moved / peak["hbm"]
         out["program_mfu"] = flops / out["program_s"] / peak["bf16"]
     if least_bytes:
-        library_s = out["matmul_s"] + out["attention_s"]
         out["least_bytes"] = least_bytes
         out["least_s"] = library_s + least_bytes / peak["hbm"]
         out["least_mfu"] = flops / out["least_s"] / peak["bf16"]
         opt_s = sum(b["s"] for b in profile.get("by_source", []) if OPTIMIZER_SOURCE in b["source"])
-        if opt and opt_s > 0:
+        if opt_bytes and opt_s > 0:
             # A card's streaming kernels reach less than its datasheet bandwidth; the optimizer's
             # (one pass over every weight, nothing to wait on but memory) say how much less.
-            out["optimizer_tbs"] = sum(opt) / opt_s / 1e12
-            out["least_measured_s"] = library_s + least_bytes / min(sum(opt) / opt_s, peak["hbm"])
+            out["optimizer_tbs"] = opt_bytes / opt_s / 1e12
+            out["least_measured_s"] = library_s + least_bytes / min(opt_bytes / opt_s, peak["hbm"])
             out["least_measured_mfu"] = flops / out["least_measured_s"] / peak["bf16"]
     return out
 

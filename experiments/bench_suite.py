@@ -436,7 +436,7 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
         traced.update(device_profile(one, hlo_text=text, hlo_path=hlo_path))
         # And again for more calls: the slope between the two is a long run's step, kernel by
         # kernel (`bench_profile.steady`); the row's note builds its floors on that as well.
-        traced_long.update(device_profile(one, calls=LONG_TRACE_CALLS, hlo_text=text))
+        traced_long.update(device_profile(one, calls=LONG_TRACE_CALLS, hlo_text=text, traffic=False))
 
     # The grouped step's time split into a long run's step and a cost paid once a timed run, then
     # the training loops: 8 * steps more of it (2 * steps, then 2 * steps for each of 3 loops),
@@ -449,7 +449,7 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
     if traced:
         out["profile"] = traced
     if traced_long:
-        out["profile_long"] = {k: v for k, v in traced_long.items() if k not in ("traffic", "top", "host")}
+        out["profile_long"] = {k: v for k, v in traced_long.items() if k not in ("top", "host")}
     comps = g * k * (k - 1) // 2 if mode == "grouped" else g * k // 2
     out.update(step_s=dt, comparisons=comps, comparisons_per_s=comps / dt, xla_flops=flops, loss=loss,
                losses=losses, compile_s=compile_s)
