@@ -4,7 +4,7 @@ each beside the floor its FLOPs and bytes allow and a peer timed in the same run
     python experiments/bench_suite.py [--quick] [--only score,train,train_lora,sim,scaling,prefs,latency] [--out DIR]
         [--timeout SECONDS] [--budget SECONDS] [--byte-prompt] [--no-fp32-check] [--peak h100|h200] [--rebuild]
         [--attention einsum|xla|cudnn] [--remat auto|on|off] [--groups G] [--no-attribution] [--previous-layouts]
-        [--xla-variant JSON ...] [--train-pack P ...]
+        [--xla-variant JSON ...] [--trace-variants] [--train-pack P ...]
 
 Smoke run on a CPU (tiny presets, small sizes; a few minutes):
 
@@ -370,7 +370,8 @@ def worker_train(args, sz, emit) -> dict:
                                           gemm_dtype=jnp.bfloat16 if gpu else jnp.float32, prefix=prefix, suffix=suffix,
                                           hlo_path=hlo, previous=args.previous_layouts,
                                           variants=[json.loads(v) for v in args.xla_variant], packs=args.train_pack,
-                                          fit_optimizer=args.fit_optimizer, on_update=so_far))
+                                          fit_optimizer=args.fit_optimizer, trace_variants=args.trace_variants,
+                                          on_update=so_far))
                 except Exception as e:  # noqa: BLE001 -- one OOM row must not end the others
                     if not is_oom(e):
                         raise
@@ -397,19 +398,19 @@ def worker_train(args, sz, emit) -> dict:
 def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gemm_dtype, prefix: int,
                suffix: int, hlo_path: str | None = None, previous: bool = False,
                variants: list[dict] = (), packs: list[int] = (), fit_optimizer: bool = False,
-               on_update=None) -> dict:
+               trace_variants: bool = False, on_update=None) -> dict:
     """One train row's measurements: the step's time (grouped: also `bench_train.steady_state`'s
     split of it; and, with `attribute`, its parts and its
     Linear matmuls timed alone; with `profile`, a device trace of 3 more steps, then one of
     `LONG_TRACE_CALLS` (`profile_long`: the two give a long run's kernels), the step's optimized
     HLO kept gzipped at `hlo_path`; with `previous`, the grouped einsum step as compiled before
-    session 31, for each of `variants` (XLA options) the grouped step compiled with them, and for a
+    session 31, for each of `variants` (XLA options) the grouped step compiled with them (with
+    `profile` and `trace_variants`, traced as the step is), and for a
     fused attention, for each of `packs`, the grouped step with that many rows a query sequence
     (`bench_train.training_pack`), each timed after it); for a fused attention, the loss against
     einsum's on the same weights. `on_update(out)` is called with what is measured so far once the
     step is timed and after each of those side variants."""
     from experiments import bench_train
-    from experiments.bench_profile import device_profile
 
     out = {}
     g, k = sz["groups"], sz["k"]
@@ -429,27 +430,17 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
         out["attention_check"] = {"einsum_loss": want, "loss": got, "rel": abs(got - want) / abs(want)}
         del ref
     del parts, model
-    traced, traced_long = {}, {}
-
-    def after(one, compiled):
-        text = compiled.as_text()
-        traced.update(device_profile(one, hlo_text=text, hlo_path=hlo_path))
-        # And again for more calls: the slope between the two is a long run's step, kernel by
-        # kernel (`bench_profile.steady`); the row's note builds its floors on that as well.
-        traced_long.update(device_profile(one, calls=LONG_TRACE_CALLS, hlo_text=text, traffic=False))
-
+    traces: dict = {}
     # The grouped step's time split into a long run's step and a cost paid once a timed run, then
     # the training loops: 8 * steps more of it (2 * steps, then 2 * steps for each of 3 loops),
     # about 2 s for `1b` and 12 s for llava-7b on an H100 (the per-pair 7B step's would be 85 s).
     losses, timing = [], ({} if mode == "grouped" else None)
-    dt, flops, loss, compile_s = bench_train.time_step(step, state, batch, sz["steps"], after=after if profile else None,
+    dt, flops, loss, compile_s = bench_train.time_step(step, state, batch, sz["steps"],
+                                                       after=_tracer(traces, hlo_path) if profile else None,
                                                        losses=losses, timing=timing)
     if timing:
         out["timing"] = timing
-    if traced:
-        out["profile"] = traced
-    if traced_long:
-        out["profile_long"] = {k: v for k, v in traced_long.items() if k not in ("top", "host")}
+    out.update(traces)
     comps = g * k * (k - 1) // 2 if mode == "grouped" else g * k // 2
     out.update(step_s=dt, comparisons=comps, comparisons_per_s=comps / dt, xla_flops=flops, loss=loss,
                losses=losses, compile_s=compile_s)
@@ -466,7 +457,8 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
             update(out)
         for o in variants:
             out.setdefault("variants", []).append({"options": o, **_step_variant(cfg, mode, batch, sz, losses,
-                                                                                 options=o)})
+                                                                                 options=o,
+                                                                                 trace=profile and trace_variants)})
             update(out)
         if fit_optimizer:
             # The row's Adam has no clipping, as the peer's AdamW; `rmjax.train.fit` clips to 0.3
@@ -490,17 +482,34 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
 
 
 LONG_TRACE_CALLS = 9  # a grouped step's second trace; its slope against the 3-call one is a long run's step
+
+
+def _tracer(into: dict, hlo_path: str | None = None):
+    """`time_step`'s `after` for a traced step: a device trace of 3 calls into `into["profile"]`
+    (its top kernels named from the compiled program, kept at `hlo_path` if given), then one of
+    `LONG_TRACE_CALLS` into `into["profile_long"]`: the slope between the two is a long run's step,
+    kernel by kernel (`bench_profile.steady`), on which the row's note builds its floors too."""
+    from experiments.bench_profile import device_profile
+
+    def after(one, compiled):
+        text = compiled.as_text()
+        into["profile"] = device_profile(one, hlo_text=text, hlo_path=hlo_path)
+        long = device_profile(one, calls=LONG_TRACE_CALLS, hlo_text=text, traffic=False)
+        into["profile_long"] = {k: v for k, v in long.items() if k not in ("top", "host")}
+
+    return after
 LOSS_TOLERANCE = 1e-2  # a step variant's losses against the row's, relative: bf16 rounding moves ~1e-3
 
 
 def _step_variant(cfg, mode: str, batch, sz, losses: list[float], *, options: dict | None = None,
-                  context=contextlib.nullcontext, tx=None) -> dict:
+                  context=contextlib.nullcontext, tx=None, trace: bool = False) -> dict:
     """The step built and traced inside `context`, compiled with XLA `options` (with optimizer `tx`
     where given), timed as the row's
     step is, from the same initial weights, against the row's `losses` (`time_step`'s): {"step_s",
-    "losses", "first_rel" (the loss at the initial weights), "update_rel" (after one update), "loss_rel"
-    (after the last step), "passed"}, or {"error"} if it cannot compile or run: a variant is a side
-    figure and must not cost the row. Only the first two decide: Adam's first updates are about
+    "timing" (`steady_state`'s split: a long run's step), "losses", "first_rel" (the loss at the
+    initial weights), "update_rel" (after one update), "loss_rel" (after the last step), "passed"},
+    with `trace` also the row's two device traces ("profile", "profile_long"), or {"error"} if it
+    cannot compile or run: a variant is a side figure and must not cost the row. Only the first two decide: Adam's first updates are about
     lr * sign(g) per weight, so gradients that differ by rounding where they are near zero move
     those weights a whole step apart, and on one batch at the step's rate the losses then drift
     apart by more than rounding however right both programs are."""
@@ -508,18 +517,20 @@ def _step_variant(cfg, mode: str, batch, sz, losses: list[float], *, options: di
 
     from experiments import bench_train
 
-    got = []
+    got, timing, traces = [], {}, {}
     try:
         with context():
             step, state, _ = bench_train.make_step(cfg, mode, compiler_options=options, tx=tx)
-            dt, _, _, _ = bench_train.time_step(step, state, batch, sz["steps"], losses=got)
+            dt, _, _, _ = bench_train.time_step(step, state, batch, sz["steps"], losses=got, timing=timing,
+                                                after=_tracer(traces) if trace else None)
     except Exception as e:  # noqa: BLE001
         return {"error": oom_message(e) if is_oom(e) else f"{type(e).__name__}: {str(e)[:300]}"}
     finally:
         jax.clear_caches()  # its compiled program and buffers go before the next one is built
     rel = [abs(a - b) / abs(b) for a, b in zip(got, losses)]
-    return {"step_s": dt, "losses": got, "loss": got[-1], "first_rel": rel[0], "update_rel": rel[1],
-            "loss_rel": rel[-1], "passed": rel[0] <= LOSS_TOLERANCE and rel[1] <= LOSS_TOLERANCE}
+    return {"step_s": dt, "timing": timing, **traces, "losses": got, "loss": got[-1], "first_rel": rel[0],
+            "update_rel": rel[1], "loss_rel": rel[-1],
+            "passed": rel[0] <= LOSS_TOLERANCE and rel[1] <= LOSS_TOLERANCE}
 
 
 def steady_state_line(t: dict) -> str:
@@ -742,7 +753,7 @@ def jobs(path: str, args, sz: dict, raw: str) -> list[tuple[str, list[str]]]:
         + (["--byte-prompt"] if args.byte_prompt else []) + (["--no-attribution"] if args.no_attribution else []) \
         + (["--groups", str(args.groups)] if args.groups else []) + ["--attention", args.attention, "--remat", args.remat] \
         + beside + [x for n in args.train_pack for x in ("--train-pack", str(n))] \
-        + (["--fit-optimizer"] if args.fit_optimizer else [])
+        + (["--fit-optimizer"] if args.fit_optimizer else []) + (["--trace-variants"] if args.trace_variants else [])
     if path == "score":
         return [("score", [py, os.path.join(HERE, "bench_latency.py"), "--verifier-preset", sz["verifier"],
                            "--policy-preset", sz["policy"], "--parts", "verifier", "--batches", sz["score_batches"],
@@ -987,22 +998,10 @@ def rows_train(jobs_out, peak) -> list[dict]:
                            + ("within tolerance)" if all(c["grad_check_passed"] for c in checked) else "**FAILED**)"))
                 shown.append(f"{impl} {_seconds(a['seconds'])}{verdict}")
             note += "; decoder attention alone, forward + backward over all layers: " + ", ".join(shown)
+        least = (elementwise_bytes(cfg, r["prefix_tokens"], r["suffix_tokens"], groups=r["groups"], k=r["k"],
+                                   trainable=r["trainable"])["total"] if form == "shared" else None)
         if r.get("profile"):
-            from experiments.bench_profile import kernel_floor, kernel_floor_line, steady, steady_line
-            from experiments.bench_profile import lines as profile_lines
-
-            note += "; " + " ".join(profile_lines(r["profile"]))
-            least = (elementwise_bytes(cfg, r["prefix_tokens"], r["suffix_tokens"], groups=r["groups"], k=r["k"],
-                                       trainable=r["trainable"])["total"] if form == "shared" else None)
-            floor = kernel_floor(r["profile"], w["flops"], peak, least)
-            if floor:
-                note += "; " + kernel_floor_line(floor)
-            st = steady(r["profile"], r["profile_long"]) if r.get("profile_long") else None
-            if st:
-                note += "; " + steady_line(st)
-                floor = kernel_floor(st, w["flops"], peak, least)
-                if floor:
-                    note += "; from these, " + kernel_floor_line(floor)
+            note += "; " + _trace_note(r, w["flops"], peak, least)
         others = ([(r["previous"]["what"], r["previous"])] if r.get("previous") else []) \
             + [(f"compiled with {json.dumps(v['options'])}", v) for v in r.get("variants", [])] \
             + ([("with rmjax.train's optimizer (clip to 0.3, then AdamW)", r["fit_optimizer"])]
@@ -1013,6 +1012,11 @@ def rows_train(jobs_out, peak) -> list[dict]:
         for what, v in others if step else ():
             note += (f"; {what}: " + (f"**FAILED**: {v['error'][:200]}" if "error" in v else
                                       f"{_seconds(v['step_s'])} against {_seconds(step)}, {variant_verdict(v)}"))
+            if "error" not in v and v.get("timing") and r.get("timing"):
+                note += (f"; over a long run {_seconds(v['timing']['step_s'])} against "
+                         f"{_seconds(r['timing']['step_s'])}")
+            if "error" not in v and v.get("profile"):
+                note += "; its " + _trace_note(v, w["flops"], peak, least)
         if r.get("no_remat_error"):
             note += f"; without remat: {r['no_remat_error'][:120]}, so remat"
         if r.get("attention_check"):
@@ -1030,6 +1034,25 @@ def rows_train(jobs_out, peak) -> list[dict]:
                         peer=(f"{_rate(peer_cps)} comparisons/s (per-pair)" if peer_cps
                               else peer_job.get("error", "missing")), peer_s=peer_s, note=note))
     return out
+
+
+def _trace_note(r: dict, flops: float, peak, least: float | None) -> str:
+    """A traced step's note (a train row's, or one of its variants'): its profile, the floors built
+    on it, and the same from the long run's kernels where it was traced twice."""
+    from experiments.bench_profile import kernel_floor, kernel_floor_line, steady, steady_line
+    from experiments.bench_profile import lines as profile_lines
+
+    note = " ".join(profile_lines(r["profile"]))
+    floor = kernel_floor(r["profile"], flops, peak, least)
+    if floor:
+        note += "; " + kernel_floor_line(floor)
+    st = steady(r["profile"], r["profile_long"]) if r.get("profile_long") else None
+    if st:
+        note += "; " + steady_line(st)
+        floor = kernel_floor(st, flops, peak, least)
+        if floor:
+            note += "; from these, " + kernel_floor_line(floor)
+    return note
 
 
 def _cost_floor(cost: dict, peak, unit: str, calls: int = 1):
@@ -1225,6 +1248,11 @@ def main(argv=None) -> int:
                    help="also time the hot paths compiled with these XLA options, a JSON object "
                         "('{\"xla_gpu_dot_merger_threshold_mb\": 0}'): on the train paths the grouped step, its loss "
                         "held to the step's; on the score path the joint pass (bench_latency's flag); repeat for more")
+    p.add_argument("--trace-variants", action="store_true",
+                   help="train paths on a GPU: also take the grouped step's device traces (3 calls, then %d) of "
+                        "each --xla-variant, as of the step itself: with '{\"xla_enable_command_buffers_during_"
+                        "profiling\": true}' that traces the step as an untraced run executes it, in CUDA graphs"
+                        % LONG_TRACE_CALLS)
     p.add_argument("--train-pack", action="append", default=[], metavar="P", type=int,
                    help="train paths with a fused --attention (xla, cudnn): also time the grouped step with P "
                         "candidate rows packed a query sequence in the attention under the gradient (the default "

@@ -471,9 +471,10 @@ def test_train_packs_are_checked_before_anything_runs(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
     args = argparse.Namespace(
         byte_prompt=False, previous_layouts=False, xla_variant=[], train_pack=[4, 8], out="o", task="t", quick=True,
-        no_attribution=True, groups=None, attention="cudnn", remat="auto", fp32_check=True, fit_optimizer=True)
+        no_attribution=True, groups=None, attention="cudnn", remat="auto", fp32_check=True, fit_optimizer=True,
+        trace_variants=True)
     command = dict(bench_suite.jobs("train", args, bench_suite.sizes(quick=True), "raw"))["train"]
-    assert " --train-pack 4 --train-pack 8 --fit-optimizer" in " ".join(command)
+    assert " --train-pack 4 --train-pack 8 --fit-optimizer --trace-variants" in " ".join(command)
 
 
 def test_a_training_step_at_another_pack_is_timed_beside_and_held_to_the_default_one(monkeypatch):
@@ -634,7 +635,7 @@ def test_train_rows_retry_with_remat_after_running_out_of_memory(monkeypatch):
     monkeypatch.setattr(bench_train, "time_attention", lambda *a, **kw: {"einsum": {"seconds": 0.0, "calls": {}}})
     args = argparse.Namespace(worker="train", remat="auto", attention="einsum", byte_prompt=False, no_attribution=True,
                               out="unused", previous_layouts=False,
-                              xla_variant=[], train_pack=[], fit_optimizer=False)
+                              xla_variant=[], train_pack=[], fit_optimizer=False, trace_variants=False)
     sz = bench_suite.sizes(quick=True)
     emitted = []
     rows = bench_suite.worker_train(args, sz, lambda res: emitted.append(len(res["rows"])))["rows"]
@@ -774,7 +775,7 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
     args = argparse.Namespace(worker="train_lora", remat="auto", attention="einsum", byte_prompt=False,
                               no_attribution=False, out=str(tmp_path), previous_layouts=True,
                               xla_variant=['{"xla_gpu_dot_merger_threshold_mb": 0}', '{"xla_gpu_no_such_flag": 1}'],
-                              train_pack=[4], fit_optimizer=True)
+                              train_pack=[4], fit_optimizer=True, trace_variants=True)
     (tmp_path / "raw").mkdir()
     sz = {**bench_suite.sizes(quick=True), "steps": 1}
     emitted = []
@@ -804,6 +805,9 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
     # ... and with other XLA options: one this XLA takes, one it refuses, which costs the row nothing.
     merged, refused = grouped["variants"]
     assert merged["options"] == {"xla_gpu_dot_merger_threshold_mb": 0} and merged["passed"]
+    # --trace-variants: the variant's long run and its two traces, taken as the row's are.
+    assert merged["timing"]["longer_steps"] == 2 and "step_s" in merged["timing"]
+    assert "no device kernels" in merged["profile"]["error"] and "no device kernels" in merged["profile_long"]["error"]
     assert "packs" not in grouped  # the einsum attention packs nothing
     # ... and with rmjax.train's optimizer: clipping before Adam's sign-like first update, so to rounding.
     clipped = grouped["fit_optimizer"]
@@ -821,6 +825,9 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
     assert "timing" not in rows[1]
     assert "backward without its barrier (before session 31): " in table() and "(both within 1e-2)" in table()
     assert 'compiled with {"xla_gpu_dot_merger_threshold_mb": 0}: ' in table()
+    assert (f"; over a long run {bench_suite._seconds(merged['timing']['step_s'])} against "
+            f"{bench_suite._seconds(grouped['timing']['step_s'])}; its device profile: the trace holds no device "
+            "kernels") in table()
     assert 'compiled with {"xla_gpu_no_such_flag": 1}: **FAILED**: ' in table()
     assert "; with rmjax.train's optimizer (clip to 0.3, then AdamW): " in table()
     grouped["step_s"] = grouped["grad_s"] - 1e-3
@@ -1063,7 +1070,7 @@ def test_cudnn_is_a_side_figure_after_the_rows_unless_the_rows_use_it(monkeypatc
         order.clear()
         args = argparse.Namespace(worker="train", remat="off", attention=attention, byte_prompt=False,
                                   no_attribution=True, out="unused", previous_layouts=False,
-                                  xla_variant=[], train_pack=[], fit_optimizer=False)
+                                  xla_variant=[], train_pack=[], fit_optimizer=False, trace_variants=False)
         rows = bench_suite.worker_train(args, sz, lambda res: None)["rows"]
         assert order == want and "cudnn" in rows[0]["attention_alone"]
 
