@@ -249,7 +249,7 @@ def traffic_summary(kernels: list[dict], top: int = 12) -> dict:
 
 def summarize(events: Iterable[tuple[str, float, float]], calls: int, wall_s: float, top: int = 12,
               sources: dict[str, str] | None = None, top_sources: int = 25) -> dict:
-    """Per call: seconds of kernels by category, the busy time (their union), the device's span
+    """Per call: seconds and counts of kernels by category, the busy time (their union), the device's span
     from first kernel start to last kernel end, its idle part, and the `top` kernels by time, each
     with its HLO source where `sources` (`hlo_sources`) names it, and then, by source, the
     `top_sources` operations and lines whose kernels took longest. `events` are (kernel name, start
@@ -257,9 +257,10 @@ def summarize(events: Iterable[tuple[str, float, float]], calls: int, wall_s: fl
     events = list(events)
     if not events:
         return {"error": "the trace holds no device kernels (a CPU, or a profiler without GPU support)"}
-    by_cat, by_name = {}, {}
+    by_cat, by_name, counts = {}, {}, {}
     for name, _, dur in events:
         by_cat[category(name)] = by_cat.get(category(name), 0.0) + dur
+        counts[category(name)] = counts.get(category(name), 0) + 1
         n, t = by_name.get(name, (0, 0.0))
         by_name[name] = (n + 1, t + dur)
     intervals = [(s, s + d) for _, s, d in events]
@@ -270,6 +271,7 @@ def summarize(events: Iterable[tuple[str, float, float]], calls: int, wall_s: fl
     out = {"calls": calls, "wall_s": wall_s / calls, "span_s": per(span), "busy_s": per(busy),
            "idle_s": per(span - busy), "kernels": len(events) / calls,
            "by_category_s": {k: per(v) for k, v in sorted(by_cat.items(), key=lambda kv: -kv[1])},
+           "kernels_by_category": {k: n / calls for k, n in counts.items()},
            "top": [{"kernel": name[:160], "category": category(name), "s": per(t), "count": n / calls,
                     **({"source": sources[name][:300]} if sources and name in sources else {})}
                    for name, (n, t) in ranked]}

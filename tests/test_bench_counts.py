@@ -146,6 +146,7 @@ def test_device_profile_sums_kernels_by_kind_and_counts_overlap_once():
     ns = lambda x: pytest.approx(x * 1e-9, rel=1e-12)  # noqa: E731  (per call, in seconds)
     assert out["by_category_s"] == {"matmul": ns(60), "other": ns(50), "attention": ns(25), "copy": ns(5)}
     assert list(out["by_category_s"]) == ["matmul", "other", "attention", "copy"]  # largest first
+    assert out["kernels_by_category"] == {"matmul": 1.0, "other": 0.5, "attention": 0.5, "copy": 0.5}
     assert out["busy_s"] == ns((150 + 50 + 10 + 20) / 2) and out["span_s"] == ns(520 / 2)
     assert out["idle_s"] == ns((520 - 230) / 2) and out["kernels"] == 2.5 and out["wall_s"] == pytest.approx(1e-6)
     assert out["top"][0] == {"kernel": "sm90_xmma_gemm_bf16bf16_f32", "category": "matmul", "s": ns(50), "count": 0.5}

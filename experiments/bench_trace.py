@@ -1,0 +1,175 @@
+"""What a device trace adds to each kernel's time, and what a traced step's kernels take untraced.
+
+On the H100 (session 38) the `1b` step's traced kernels add up to 69.2 ms busy a step, against a
+64.5 ms step over a long run untraced, and they add up to the same with the step's CUDA graphs kept
+while tracing (`xla_enable_command_buffers_during_profiling`): the trace lengthens the kernels
+themselves. A floor built on traced kernel times then errs slow by that much, and which kernels
+carry it decides whether the floor allows a target. This measures it kernel by kernel: chains of
+one kernel, each fed by the one before so that none can overlap or be merged, timed untraced (the
+slope between chains of `SHORT` and `LONG` kernels, one program each, so the per-kernel figure
+holds no launch) and traced (the kernels' busy time). Kernels:
+
+- `update`: a one-element in-place update (`x.at[0].add`), the smallest kernel a step runs;
+- `gemm`: `[M, D] @ [D, D]` bf16, M the grouped step's decoder rows, D its width (a q or o
+  projection), with an orthogonal `[D, D]` so that the values neither grow nor vanish;
+- `attention`: the decoder's fused attention forward at the step's prefill shape, each output the
+  next call's queries (cuDNN on a GPU; "xla" on a CPU, where only the wiring is tested).
+
+With `--step`, the grouped `1b` step (the suite's shapes, cuDNN attention) is then timed over runs
+of 3, 6 and 24 steps (the slopes: a long run's step) and traced for 3 calls, and its traced kernel
+time by kind is corrected by each kind's measured excess times its kernel count (`corrected`): the
+corrected busy time against the untraced long-run step says whether the excess is accounted for.
+
+    python experiments/bench_trace.py --out trace.json [--step]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SHORT, LONG = 40, 200  # kernels a chain; the untraced figure is the slope between the two
+
+
+def chains(quick: bool) -> dict:
+    """{kind: (function(x, n) running n chained kernels, x, what)} at the `1b` step's shapes, or
+    at tiny ones with `quick` (a CPU)."""
+    from rmjax.models.decoder import attention
+    from rmjax.models.verifier import verifier_preset
+
+    d = verifier_preset("tiny" if quick else "1b").decoder
+    rows, prefix, groups = (64, 20, 2) if quick else (8 * 263 + 8 * 8 * 33, 263, 8)  # suite: G 8, K 8, 263 + 33
+    rng = np.random.default_rng(0)
+    w = jnp.asarray(np.linalg.qr(rng.standard_normal((d.width, d.width)))[0], jnp.bfloat16)
+    impl = "xla" if jax.default_backend() == "cpu" else "cudnn"
+    kv, r, hd = d.num_kv_heads, d.num_heads // d.num_kv_heads, d.hd
+    k, v = (jnp.asarray(rng.standard_normal((groups, 1, prefix, kv, hd)), jnp.bfloat16) for _ in range(2))
+    causal = jnp.tril(jnp.ones((prefix, prefix), bool))[None, None]
+
+    def update(x, n):
+        for _ in range(n):
+            x = x.at[0].add(1.0)
+        return x
+
+    def gemm(x, n):
+        for _ in range(n):
+            x = jnp.matmul(x, w, preferred_element_type=jnp.float32).astype(x.dtype)
+        return x
+
+    def attend(q, n):
+        for _ in range(n):
+            q = attention(q, k, v, causal, None, impl)
+        return q
+
+    return {"update": (update, jnp.zeros((1024,), jnp.float32), "x.at[0].add(1) on f32[1024]"),
+            "gemm": (gemm, jnp.asarray(rng.standard_normal((rows, d.width)), jnp.bfloat16),
+                     f"bf16 [{rows}, {d.width}] @ [{d.width}, {d.width}]"),
+            "attention": (attend, jnp.asarray(rng.standard_normal((groups, 1, prefix, kv, r, hd)), jnp.bfloat16),
+                          f"{impl} attention forward, [{groups}, 1, {prefix}, {kv}, {r}, {hd}] causal")}
+
+
+def _best(fn, x, calls: int = 5) -> float:
+    jax.block_until_ready(fn(x))
+    best = float("inf")
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(x))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def per_kernel(fn, x) -> dict:
+    """One link of a chain (a kernel, or the few one call of it runs): its seconds untraced (the
+    slope between chains of SHORT and LONG links, best of 5 calls each) and traced (the kernels'
+    busy time over 3 calls of the LONG chain, a link's share), the kernels a link runs, the most
+    frequent kernel's name, and the excess of the traced time per kernel."""
+    from experiments.bench_profile import device_profile
+
+    short, long = (jax.jit(lambda a, n=n: fn(a, n)) for n in (SHORT, LONG))
+    out = {"untraced_s": (_best(long, x) - _best(short, x)) / (LONG - SHORT)}
+    prof = device_profile(lambda: long(x), calls=3)
+    if "error" in prof:
+        return {**out, "error": prof["error"]}
+    out.update(traced_s=prof["busy_s"] / LONG, kernels_per_link=prof["kernels"] / LONG,
+               kernel=max(prof["top"], key=lambda t: t["count"])["kernel"])
+    out["excess_s"] = (out["traced_s"] - out["untraced_s"]) / out["kernels_per_link"]
+    return out
+
+
+# Which chain's excess stands for each kind of a step's kernels.
+STANDS_FOR = {"matmul": "gemm", "attention": "attention", "other": "update", "copy": "update"}
+
+
+def corrected(profile: dict, kernels: dict) -> dict:
+    """A traced step's kernel seconds by kind, each less its kernel count times the excess its
+    chain measured (`STANDS_FOR`): {"by_category_s", "busy_s" (their sum: a lower figure than
+    the traced union only where kernels overlap, which one stream's do not), "library_s" (matmul
+    + attention)}."""
+    counts = profile["kernels_by_category"]
+    cats = {c: t - counts.get(c, 0) * kernels[STANDS_FOR.get(c, "update")]["excess_s"]
+            for c, t in profile["by_category_s"].items()}
+    return {"by_category_s": cats, "busy_s": sum(cats.values()),
+            "library_s": cats.get("matmul", 0.0) + cats.get("attention", 0.0)}
+
+
+def step(quick: bool) -> dict:
+    """The suite's grouped train step (`1b`, cuDNN; `tiny`, einsum with `quick`): seconds a step
+    over runs of 3, 6 and 24 (each after the one before, state donated through), the slopes, and a
+    3-call trace."""
+    from experiments import bench_train
+    from experiments.bench_latency import LLAMA_SUFFIX_TOKENS, LLAMA_TEXT_TOKENS, shorten_prompt
+    from experiments.bench_profile import device_profile
+    from rmjax.models.verifier import verifier_preset
+
+    cfg = verifier_preset("tiny" if quick else "1b", dtype="float32" if quick else "bfloat16",
+                          attention="einsum" if quick else "cudnn")
+    images, prompt, tokens, nrmse = bench_train.inputs(cfg, 2 if quick else 8, 8)
+    batch = (images, shorten_prompt(prompt, LLAMA_TEXT_TOKENS, LLAMA_SUFFIX_TOKENS), tokens, nrmse)
+    jitted, state, _ = bench_train.make_step(cfg, "grouped")
+    compiled = jitted.lower(state, *batch).compile()
+    state, loss = compiled(state, *batch)
+    jax.block_until_ready(loss)
+    runs = {}
+    for n in (3, 6, 24):
+        state, _, _, runs[n], _ = bench_train._run_steps(compiled, state, batch, n, [])
+    box = [state]
+
+    def one():
+        box[0], out = compiled(box[0], *batch)
+        return out
+
+    return {"runs_s": {str(n): s for n, s in runs.items()}, "slope_3_6_s": (runs[6] - runs[3]) / 3,
+            "slope_6_24_s": (runs[24] - runs[6]) / 18, "profile": device_profile(one, hlo_text=compiled.as_text())}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, help="JSON file to write (atomically)")
+    p.add_argument("--step", action="store_true", help="also time and trace the grouped 1b step, and correct its trace")
+    p.add_argument("--quick", action="store_true", help="tiny shapes (a CPU run: only the wiring means anything)")
+    args = p.parse_args(argv)
+    from rmjax.fileio import atomic_write_text
+
+    out = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "chains": [SHORT, LONG], "kernels": {}}
+    for kind, (fn, x, what) in chains(args.quick).items():
+        out["kernels"][kind] = {"what": what, **per_kernel(fn, x)}
+        print(f"{kind}: {json.dumps(out['kernels'][kind])}", file=sys.stderr, flush=True)
+        atomic_write_text(args.out, json.dumps(out, indent=2))
+    if args.step:
+        out["step"] = step(args.quick)
+        prof = out["step"]["profile"]
+        if "error" not in prof and not any("error" in k for k in out["kernels"].values()):
+            out["step"]["corrected"] = corrected(prof, out["kernels"])
+        print(f"step: {json.dumps({k: v for k, v in out['step'].items() if k != 'profile'})}", file=sys.stderr)
+        atomic_write_text(args.out, json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
