@@ -432,8 +432,9 @@ def _train_row(cfg, mode: str, batch, sz, *, attribute: bool, profile: bool, gem
     del parts, model
     traces: dict = {}
     # The grouped step's time split into a long run's step and a cost paid once a timed run, then
-    # the training loops: 8 * steps more of it (2 * steps, then 2 * steps for each of 3 loops),
-    # about 2 s for `1b` and 12 s for llava-7b on an H100 (the per-pair 7B step's would be 85 s).
+    # the training loops: 16 * steps more of it (2 * steps, LONG_RUN * steps, then 2 * steps for
+    # each of 3 loops), about 3.4 s for `1b` and 24 s for llava-7b on an H100 (the per-pair 7B
+    # step's would be 170 s).
     losses, timing = [], ({} if mode == "grouped" else None)
     dt, flops, loss, compile_s = bench_train.time_step(step, state, batch, sz["steps"],
                                                        after=_tracer(traces, hlo_path) if profile else None,
@@ -535,7 +536,7 @@ def _step_variant(cfg, mode: str, batch, sz, losses: list[float], *, options: di
 
 def steady_state_line(t: dict) -> str:
     """`bench_train.steady_state`'s split, as a train row's note gives it."""
-    return (f"{t['longer_steps']} more steps in {_seconds(t['longer_s'])} against {t['steps']} in "
+    return (f"a run of {t['longer_steps']} steps in {_seconds(t['longer_s'])} against {t['steps']} in "
             f"{_seconds(t['first_s'])}: a step alone {_seconds(t['step_s'])} and {_seconds(t['fixed_s'])} "
             f"once a run; the host enqueues a step in {_seconds(t['enqueue_s'])}, the first in "
             f"{_seconds(t['first_call_s'])}" + (

@@ -149,8 +149,8 @@ def time_step(step, state, args, steps: int, after: Callable | None = None, loss
     if given, is then called with a function that runs one more step and returns its loss (the
     step donates its state, so only this function can go on stepping it: a profile of the same
     compiled step, say) and with the compiled step (whose optimized HLO names the profile's
-    kernels). `timing`, if given, gets `steady_state`'s split of the step's time, from `2 * steps`
-    more steps."""
+    kernels). `timing`, if given, gets `steady_state`'s split of the step's time, from runs of
+    `2 * steps` and `LONG_RUN * steps` more steps, and the training loops' figures."""
     t0 = time.perf_counter()
     compiled = step.lower(state, *args).compile()  # called directly below: one compile, not two
     compile_s = time.perf_counter() - t0
@@ -165,8 +165,9 @@ def time_step(step, state, args, steps: int, after: Callable | None = None, loss
     if losses is not None:
         losses.extend(float(x) for x in seen)
     if timing is not None:
-        state, _, enqueue_s, longer_s, first_call_s = _run_steps(compiled, state, args, 2 * steps, [])
-        timing.update(steady_state(steps, first_s, longer_s, enqueue_s, first_call_s))
+        state, _, _, short_s, _ = _run_steps(compiled, state, args, 2 * steps, [])
+        state, _, enqueue_s, longer_s, first_call_s = _run_steps(compiled, state, args, LONG_RUN * steps, [])
+        timing.update(steady_state(2 * steps, short_s, LONG_RUN * steps, longer_s, enqueue_s, first_call_s))
         state, timing["loops"] = time_loops(compiled, state, args, 2 * steps)
     if after is not None:
         box = [state]
@@ -222,17 +223,25 @@ def time_loops(compiled, state, args, n: int) -> tuple[Any, dict]:
     return state, out
 
 
-def steady_state(steps: int, first_s: float, longer_s: float, enqueue_s: float, first_call_s: float) -> dict:
-    """A run of `steps` steps took `first_s`, a run of `2 * steps` took `longer_s`: each is a fixed
-    cost paid once a run (the wait before the first kernel, the last step's drain) plus the steps,
-    so their difference is `steps` steps alone. The step a long training run sees is that slope; the
-    timed mean (`first_s / steps`) carries the fixed cost divided by `steps`. `enqueue_s`, the host's
-    time to dispatch the longer run, says whether the host keeps ahead of the device: a host that
-    enqueues a step in about the step's time is what sets the pace. `first_call_s`, the host time
-    of that run's first call, is what the device waits for before a run's first kernel."""
-    step_s = (longer_s - first_s) / steps
-    return {"steps": steps, "first_s": first_s, "longer_steps": 2 * steps, "longer_s": longer_s,
-            "step_s": step_s, "fixed_s": first_s - steps * step_s, "enqueue_s": enqueue_s / (2 * steps),
+# The long run `steady_state` takes, in multiples of a timed run's steps. On an H100 (session 38)
+# the `1b` step's slope between runs of 3 and 6 steps was 64.5-67.6 ms, between 6 and 24 70.5 ms:
+# a run's first steps after the card sat idle are faster than its sustained ones, so a slope
+# that short reads a long run as faster than it is.
+LONG_RUN = 8
+
+
+def steady_state(steps: int, first_s: float, longer_steps: int, longer_s: float, enqueue_s: float,
+                 first_call_s: float) -> dict:
+    """A run of `steps` steps took `first_s`, a run of `longer_steps` took `longer_s`: each is a
+    fixed cost paid once a run (the wait before the first kernel, the last step's drain) plus the
+    steps, so their difference is `longer_steps - steps` steps alone. The step a long training run
+    sees is that slope; a timed mean carries the fixed cost divided by its steps. `enqueue_s`, the
+    host's time to dispatch the longer run, says whether the host keeps ahead of the device: a host
+    that enqueues a step in about the step's time is what sets the pace. `first_call_s`, the host
+    time of that run's first call, is what the device waits for before a run's first kernel."""
+    step_s = (longer_s - first_s) / (longer_steps - steps)
+    return {"steps": steps, "first_s": first_s, "longer_steps": longer_steps, "longer_s": longer_s,
+            "step_s": step_s, "fixed_s": first_s - steps * step_s, "enqueue_s": enqueue_s / longer_steps,
             "first_call_s": first_call_s}
 
 

@@ -515,32 +515,32 @@ def test_a_training_step_at_another_pack_is_timed_beside_and_held_to_the_default
 
 
 def test_the_step_a_long_run_sees_is_the_slope_of_two_timed_runs():
-    """`bench_train.steady_state`: runs of 3 and 6 steps that took 0.35 s and 0.65 s are 0.1 s a
-    step plus 0.05 s once a run (by hand), and a host that enqueued the 6 in 0.12 s took 0.02 s a
-    step. `time_step(timing=)` steps its donated state through the timed run and then the longer
-    one (the state counts its calls) and records both, without adding the longer run's losses to
+    """`bench_train.steady_state`: runs of 6 and 24 steps that took 0.65 s and 2.45 s are 0.1 s a
+    step plus 0.05 s once a run (by hand), and a host that enqueued the 24 in 0.48 s took 0.02 s a
+    step. `time_step(timing=)` steps its donated state through the timed run and then the two
+    longer ones (the state counts its calls) and records them, without adding their losses to
     `losses`, whose first entries the variants' checks read."""
     import jax.numpy as jnp
 
     from experiments import bench_suite
 
-    t = bench_train.steady_state(3, 0.35, 0.65, 0.12, 0.03)
+    t = bench_train.steady_state(6, 0.65, 24, 2.45, 0.48, 0.03)
     assert t["step_s"] == pytest.approx(0.1) and t["fixed_s"] == pytest.approx(0.05)
-    assert t["enqueue_s"] == pytest.approx(0.02) and (t["steps"], t["longer_steps"]) == (3, 6)
-    assert bench_suite.steady_state_line(t) == ("6 more steps in 650.00 ms against 3 in 350.00 ms: a step "
+    assert t["enqueue_s"] == pytest.approx(0.02) and (t["steps"], t["longer_steps"]) == (6, 24)
+    assert bench_suite.steady_state_line(t) == ("a run of 24 steps in 2.5 s against 6 in 650.00 ms: a step "
                                                 "alone 100.00 ms and 50.00 ms once a run; the host enqueues "
                                                 "a step in 20.00 ms, the first in 30.00 ms")
-    noisy = bench_suite.steady_state_line(bench_train.steady_state(3, 0.30, 0.62, 0.12, 0.03))  # the intercept below 0
+    noisy = bench_suite.steady_state_line(bench_train.steady_state(3, 0.30, 6, 0.62, 0.12, 0.03))  # the intercept below 0
     assert "a step alone 106.67 ms and -20.00 ms once a run" in noisy
     step = jax.jit(lambda calls, x: (calls + 1, (calls + x).astype(jnp.float32)), donate_argnums=0)
     losses, timing, after = [], {}, []
     _, _, last, _ = bench_train.time_step(step, jnp.int32(0), (jnp.int32(0),), 3, losses=losses, timing=timing,
                                           after=lambda one, compiled: after.append(float(one())))
     assert losses == [0.0, 1.0, 2.0, 3.0] and last == 3.0  # the warm-up, 3 timed steps, whose last it returns
-    assert after == [28.0]  # 1 + 3 + 6 calls, then 6 of each of the 3 loops
-    assert (timing["steps"], timing["longer_steps"]) == (3, 6) and timing["longer_s"] > 0 < timing["first_s"]
-    assert timing["fixed_s"] == pytest.approx(timing["first_s"] - 3 * timing["step_s"])
-    assert 0 < timing["first_call_s"] <= 6 * timing["enqueue_s"]
+    assert bench_train.LONG_RUN == 8 and after == [52.0]  # 1 + 3 + 6 + 24 calls, then 6 of each of the 3 loops
+    assert (timing["steps"], timing["longer_steps"]) == (6, 24) and timing["longer_s"] > 0 < timing["first_s"]
+    assert timing["fixed_s"] == pytest.approx(timing["first_s"] - 6 * timing["step_s"])
+    assert 0 < timing["first_call_s"] <= 24 * timing["enqueue_s"]
     assert timing["loops"]["steps"] == 6 and all(timing["loops"][f"{n}_s"] > 0 for n in LOOPS)
     assert "; as a training loop, reading each loss before the next step " in bench_suite.steady_state_line(timing)
 
@@ -807,7 +807,7 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
     merged, refused = grouped["variants"]
     assert merged["options"] == {"xla_gpu_dot_merger_threshold_mb": 0} and merged["passed"]
     # --trace-variants: the variant's long run and its two traces, taken as the row's are.
-    assert merged["timing"]["longer_steps"] == 2 and "step_s" in merged["timing"]
+    assert merged["timing"]["longer_steps"] == 8 and "step_s" in merged["timing"]
     assert "no device kernels" in merged["profile"]["error"] and "no device kernels" in merged["profile_long"]["error"]
     assert "packs" not in grouped  # the einsum attention packs nothing
     # ... and with rmjax.train's optimizer: clipping before Adam's sign-like first update, so to rounding.
@@ -822,7 +822,7 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
                                            bench_suite.PEAKS["h100"])[0]["note"]
     grouped["step_s"] = grouped["grad_s"] + 2e-3
     assert "+ update 2.00 ms" in table() and "device profile: the trace holds no device kernels" in table()
-    assert grouped["timing"]["longer_steps"] == 2 and "; 2 more steps in " in table()  # a long run's step
+    assert grouped["timing"]["longer_steps"] == 8 and "; a run of 8 steps in " in table()  # a long run's step
     assert "timing" not in rows[1]
     assert "backward without its barrier (before session 31): " in table() and "(both within 1e-2)" in table()
     assert 'compiled with {"xla_gpu_dot_merger_threshold_mb": 0}: ' in table()
