@@ -15,12 +15,13 @@ holds no launch) and traced (the kernels' busy time). Kernels:
 - `attention`: the decoder's fused attention forward at the step's prefill shape, each output the
   next call's queries (cuDNN on a GPU; "xla" on a CPU, where only the wiring is tested).
 
-With `--step`, the grouped `1b` step (the suite's shapes, cuDNN attention) is then timed over runs
-of 3, 6 and 24 steps (the slopes: a long run's step) and traced for 3 calls, and its traced kernel
-time by kind is corrected by each kind's measured excess times its kernel count (`corrected`): the
-corrected busy time against the untraced long-run step says whether the excess is accounted for.
+With `--step`, the grouped `1b` step (the suite's shapes, cuDNN attention; or `llava-7b` + LoRA)
+is then timed over runs of 3, 6 and 24 steps (the slopes: a long run's step) and traced for 3
+calls, and its traced kernel time by kind is corrected by each kind's measured excess times its
+kernel count (`corrected`): the corrected busy time against the untraced long-run step says
+whether the excess is accounted for.
 
-    python experiments/bench_trace.py --out trace.json [--step]
+    python experiments/bench_trace.py --out trace.json [--step [1b|llava-7b]] [--no-chains]
 """
 
 from __future__ import annotations
@@ -118,16 +119,21 @@ def corrected(profile: dict, kernels: dict) -> dict:
             "library_s": cats.get("matmul", 0.0) + cats.get("attention", 0.0)}
 
 
-def step(quick: bool) -> dict:
-    """The suite's grouped train step (`1b`, cuDNN; `tiny`, einsum with `quick`): seconds a step
-    over runs of 3, 6 and 24 (each after the one before, state donated through), the slopes, and a
-    3-call trace."""
+def step(preset: str, quick: bool) -> dict:
+    """The suite's grouped train step of `preset` (cuDNN attention, bf16; `llava-7b` with LoRA
+    r = 512 on a bf16 base, as the suite's `train_lora` path; `tiny`, fp32 and einsum, with
+    `quick`): seconds a step over runs of 3, 6 and 24 (each after the one before, state donated
+    through), the slopes, and a 3-call trace."""
     from experiments import bench_train
     from experiments.bench_latency import LLAMA_SUFFIX_TOKENS, LLAMA_TEXT_TOKENS, shorten_prompt
     from experiments.bench_profile import device_profile
+    from rmjax.models.lora import LoRAConfig
     from rmjax.models.verifier import verifier_preset
 
-    cfg = verifier_preset("tiny" if quick else "1b", dtype="float32" if quick else "bfloat16",
+    lora = preset == "llava-7b"
+    cfg = verifier_preset("tiny" if quick else preset, dtype="float32" if quick else "bfloat16",
+                          param_dtype="bfloat16" if lora else "float32",
+                          lora=LoRAConfig(rank=8 if quick else 512, alpha=2 if quick else 128) if lora else None,
                           attention="einsum" if quick else "cudnn")
     images, prompt, tokens, nrmse = bench_train.inputs(cfg, 2 if quick else 8, 8)
     batch = (images, shorten_prompt(prompt, LLAMA_TEXT_TOKENS, LLAMA_SUFFIX_TOKENS), tokens, nrmse)
@@ -151,20 +157,24 @@ def step(quick: bool) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="JSON file to write (atomically)")
-    p.add_argument("--step", action="store_true", help="also time and trace the grouped 1b step, and correct its trace")
+    p.add_argument("--step", nargs="?", const="1b", choices=("1b", "llava-7b"), default=None,
+                   help="also time and trace the grouped step of this preset (1b if none given; llava-7b: with "
+                        "LoRA r=512, as the suite's train_lora path), and correct its trace by the chains'")
+    p.add_argument("--no-chains", dest="chains", action="store_false",
+                   help="skip the chains (a step's trace is then not corrected)")
     p.add_argument("--quick", action="store_true", help="tiny shapes (a CPU run: only the wiring means anything)")
     args = p.parse_args(argv)
     from rmjax.fileio import atomic_write_text
 
     out = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "chains": [SHORT, LONG], "kernels": {}}
-    for kind, (fn, x, what) in chains(args.quick).items():
+    for kind, (fn, x, what) in chains(args.quick).items() if args.chains else ():
         out["kernels"][kind] = {"what": what, **per_kernel(fn, x)}
         print(f"{kind}: {json.dumps(out['kernels'][kind])}", file=sys.stderr, flush=True)
         atomic_write_text(args.out, json.dumps(out, indent=2))
     if args.step:
-        out["step"] = step(args.quick)
+        out["step"] = {"preset": args.step, **step(args.step, args.quick)}
         prof = out["step"]["profile"]
-        if "error" not in prof and not any("error" in k for k in out["kernels"].values()):
+        if "error" not in prof and out["kernels"] and not any("error" in k for k in out["kernels"].values()):
             out["step"]["corrected"] = corrected(prof, out["kernels"])
         print(f"step: {json.dumps({k: v for k, v in out['step'].items() if k != 'profile'})}", file=sys.stderr)
         atomic_write_text(args.out, json.dumps(out, indent=2))
