@@ -971,6 +971,9 @@ def rows_train(jobs_out, peak) -> list[dict]:
             long_step = r["timing"]["step_s"]
             if peak and long_step > 0:  # the timed mean carries a run's start; a long run pays it once
                 note += f"; MFU over a long run {100 * w['flops'] / long_step / peak['bf16']:.1f}%"
+            if r["timing"]["longer_steps"] <= 2 * r["timing"]["steps"]:
+                note += (" (a slope between runs of 3 and 6 steps, as taken before session 38: on an H100 it read "
+                         "the 1b step 6-9% faster than the slope from 6 to 24 steps, which now replaces it)")
         if r.get("gemm") and step:
             # The measured floor: the step's Linear matmuls alone, at the rate this card reaches on
             # their shapes (attention, norms, the update and everything else come on top of it).

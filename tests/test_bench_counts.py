@@ -823,6 +823,10 @@ def test_train_worker_runs_with_the_accelerators_settings(monkeypatch, tmp_path)
     grouped["step_s"] = grouped["grad_s"] + 2e-3
     assert "+ update 2.00 ms" in table() and "device profile: the trace holds no device kernels" in table()
     assert grouped["timing"]["longer_steps"] == 8 and "; a run of 8 steps in " in table()  # a long run's step
+    assert "as taken before session 38" not in table()
+    grouped["timing"].update(steps=3, longer_steps=6)  # a row stored before LONG_RUN: its slope says so
+    assert "(a slope between runs of 3 and 6 steps, as taken before session 38" in table()
+    grouped["timing"].update(steps=2, longer_steps=8)
     assert "timing" not in rows[1]
     assert "backward without its barrier (before session 31): " in table() and "(both within 1e-2)" in table()
     assert 'compiled with {"xla_gpu_dot_merger_threshold_mb": 0}: ' in table()
