@@ -499,6 +499,8 @@ def _tracer(into: dict, hlo_path: str | None = None):
         into["profile_long"] = {k: v for k, v in long.items() if k not in ("top", "host")}
 
     return after
+
+
 LOSS_TOLERANCE = 1e-2  # a step variant's losses against the row's, relative: bf16 rounding moves ~1e-3
 
 
@@ -510,10 +512,11 @@ def _step_variant(cfg, mode: str, batch, sz, losses: list[float], *, options: di
     "timing" (`steady_state`'s split: a long run's step), "losses", "first_rel" (the loss at the
     initial weights), "update_rel" (after one update), "loss_rel" (after the last step), "passed"},
     with `trace` also the row's two device traces ("profile", "profile_long"), or {"error"} if it
-    cannot compile or run: a variant is a side figure and must not cost the row. Only the first two decide: Adam's first updates are about
-    lr * sign(g) per weight, so gradients that differ by rounding where they are near zero move
-    those weights a whole step apart, and on one batch at the step's rate the losses then drift
-    apart by more than rounding however right both programs are."""
+    cannot compile or run: a variant is a side figure and must not cost the row. Only the first two
+    decide: Adam's first updates are about lr * sign(g) per weight, so gradients that differ by
+    rounding where they are near zero move those weights a whole step apart, and on one batch at
+    the step's rate the losses then drift apart by more than rounding however right both programs
+    are."""
     import jax
 
     from experiments import bench_train
@@ -973,7 +976,7 @@ def rows_train(jobs_out, peak) -> list[dict]:
                 note += f"; MFU over a long run {100 * w['flops'] / long_step / peak['bf16']:.1f}%"
             if r["timing"]["longer_steps"] <= 2 * r["timing"]["steps"]:
                 note += (" (a slope between runs of 3 and 6 steps, as taken before session 38: on an H100 it read "
-                         "the 1b step 6-9% faster than the slope from 6 to 24 steps, which now replaces it)")
+                         "the 1b step 4-9% faster than the slope from 6 to 24 steps, which now replaces it)")
         if r.get("gemm") and step:
             # The measured floor: the step's Linear matmuls alone, at the rate this card reaches on
             # their shapes (attention, norms, the update and everything else come on top of it).
@@ -1253,9 +1256,9 @@ def main(argv=None) -> int:
                         "('{\"xla_gpu_dot_merger_threshold_mb\": 0}'): on the train paths the grouped step, its loss "
                         "held to the step's; on the score path the joint pass (bench_latency's flag); repeat for more")
     p.add_argument("--trace-variants", action="store_true",
-                   help="train paths on a GPU: also take the grouped step's device traces (3 calls, then %d) of "
-                        "each --xla-variant, as of the step itself: with '{\"xla_enable_command_buffers_during_"
-                        "profiling\": true}' that traces the step as an untraced run executes it, in CUDA graphs"
+                   help="train paths on a GPU: trace each --xla-variant of the grouped step as the step itself is "
+                        "traced (3 calls, then %d); with '{\"xla_enable_command_buffers_during_profiling\": true}' "
+                        "the trace keeps the step's CUDA graphs, which XLA otherwise drops while a profiler runs"
                         % LONG_TRACE_CALLS)
     p.add_argument("--train-pack", action="append", default=[], metavar="P", type=int,
                    help="train paths with a fused --attention (xla, cudnn): also time the grouped step with P "

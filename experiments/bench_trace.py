@@ -1,13 +1,15 @@
 """What a device trace adds to each kernel's time, and what a traced step's kernels take untraced.
 
-On the H100 (session 38) the `1b` step's traced kernels add up to 69.2 ms busy a step, against a
-64.5 ms step over a long run untraced, and they add up to the same with the step's CUDA graphs kept
-while tracing (`xla_enable_command_buffers_during_profiling`): the trace lengthens the kernels
-themselves. A floor built on traced kernel times then errs slow by that much, and which kernels
-carry it decides whether the floor allows a target. This measures it kernel by kernel: chains of
-one kernel, each fed by the one before so that none can overlap or be merged, timed untraced (the
-slope between chains of `SHORT` and `LONG` kernels, one program each, so the per-kernel figure
-holds no launch) and traced (the kernels' busy time). Kernels:
+A floor built on a step's traced kernel times (`bench_profile.kernel_floor`) is a floor only if a
+trace does not lengthen the kernels. On the H100 (session 38) the `1b` step's traced kernels added
+up to 69.2 ms busy a step against 64.5 ms for an untraced step (the slope between runs of 3 and 6
+steps), with or without the step's CUDA graphs kept while tracing. This measures a trace's excess
+kernel by kind: chains of one kernel, each fed by the one before so that none can overlap or be
+merged, timed untraced (the slope between chains of `SHORT` and `LONG` links, one program each, so
+the per-link figure holds no launch) and traced (the kernels' busy time). It found a GEMM 0.5% over
+its untraced time and the other kernels under it, and the 64.5 ms a short slope's error: the 1b
+step over 6 to 24 steps takes 70.5 ms, its corrected trace 70.1 (BENCHMARKS.md, "One H100, sixth
+time"). Kernels:
 
 - `update`: a one-element in-place update (`x.at[0].add`), the smallest kernel a step runs;
 - `gemm`: `[M, D] @ [D, D]` bf16, M the grouped step's decoder rows, D its width (a q or o

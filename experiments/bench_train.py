@@ -224,9 +224,9 @@ def time_loops(compiled, state, args, n: int) -> tuple[Any, dict]:
 
 
 # The long run `steady_state` takes, in multiples of a timed run's steps. On an H100 (session 38)
-# the `1b` step's slope between runs of 3 and 6 steps was 64.5-67.6 ms, between 6 and 24 70.5 ms:
-# a run's first steps after the card sat idle are faster than its sustained ones, so a slope
-# that short reads a long run as faster than it is.
+# the `1b` step's slope between runs of 3 and 6 steps came out at 64.5-67.6 ms, below its own
+# traced kernels (69 ms busy), and between 6 and 24 steps at 70.5 ms, which the trace agrees
+# with: a 3-step run's fixed cost is not a longer run's, so a slope that short misreads the step.
 LONG_RUN = 8
 
 
