@@ -5,11 +5,11 @@ trace does not lengthen the kernels. On the H100 (session 38) the `1b` step's tr
 up to 69.2 ms busy a step against 64.5 ms for an untraced step (the slope between runs of 3 and 6
 steps), with or without the step's CUDA graphs kept while tracing. This measures a trace's excess
 for each kind of kernel: chains of one kernel, each fed by the one before so that none can overlap
-or be merged, timed untraced (the slope between chains of `SHORT` and `LONG` links, one program each, so
-the per-link figure holds no launch) and traced (the kernels' busy time). It found a GEMM 0.5% over
-its untraced time and the other kernels under it, and the 64.5 ms a short slope's error: the 1b
-step over 6 to 24 steps takes 70.5 ms, its corrected trace 70.1 (BENCHMARKS.md, "One H100, sixth
-time"). Kernels:
+or be merged, timed untraced (the slope between chains of `SHORT` and `LONG` links, one program
+each, so the per-link figure holds no launch) and traced (the kernels' busy time). It found a GEMM
+0.5% over its untraced time and the other kernels under it, and the 64.5 ms a short slope's error:
+the 1b step over 6 to 24 steps takes 70.5 ms, its corrected trace 70.1 (BENCHMARKS.md, "One H100,
+sixth time"). Kernels:
 
 - `update`: a one-element in-place update (`x.at[0].add`), the smallest kernel a step runs;
 - `gemm`: `[M, D] @ [D, D]` bf16, M the grouped step's decoder rows, D its width (a q or o
