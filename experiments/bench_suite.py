@@ -297,6 +297,20 @@ def accelerated() -> bool:
     return jax.devices()[0].platform != "cpu"
 
 
+def train_config(preset: str, rank: int, gpu: bool, attention: str):
+    """The verifier config of a train path's rows: `preset`, LoRA of `rank` (0: full fine-tuning),
+    bf16 compute on a GPU (fp32 on a CPU, where cuDNN attention falls back to einsum). Under LoRA the
+    frozen base is bf16 too (14 GB for 7B, not 28), as the paper trains; full fine-tuning keeps
+    fp32 master weights."""
+    from rmjax.models.lora import LoRAConfig
+    from rmjax.models.verifier import verifier_preset
+
+    return verifier_preset(preset, dtype="bfloat16" if gpu else "float32",
+                           param_dtype="bfloat16" if (gpu and rank) else "float32",
+                           lora=LoRAConfig(rank=rank, alpha=rank / 4) if rank else None,
+                           attention="einsum" if (attention == "cudnn" and not gpu) else attention)
+
+
 def worker_train(args, sz, emit) -> dict:
     """bench_train's grouped and per-pair steps for the path's preset (`sz["train"]` or `sz["train_lora"]`),
     with this suite's dtypes, remat and prompt lengths; `emit`s the rows so far after each."""
@@ -305,20 +319,15 @@ def worker_train(args, sz, emit) -> dict:
 
     from experiments import bench_train
     from experiments.bench_latency import LLAMA_SUFFIX_TOKENS, LLAMA_TEXT_TOKENS, shorten_prompt
-    from rmjax.models.lora import LoRAConfig, trainable_filter
-    from rmjax.models.verifier import abstract_verifier, count_params, verifier_preset
+    from rmjax.models.lora import trainable_filter
+    from rmjax.models.verifier import abstract_verifier, count_params
 
     gpu = accelerated()
     rows = []
     for spec in [sz[args.worker]]:
         preset, rank = spec["preset"], spec["lora_rank"]
         big = preset in ("1b", "llava-7b")
-        # 7B under LoRA: the frozen base in bf16 (14 GB, not 28), as the paper trains in bf16;
-        # full fine-tuning keeps fp32 master weights.
-        cfg = verifier_preset(preset, dtype="bfloat16" if gpu else "float32",
-                              param_dtype="bfloat16" if (gpu and rank) else "float32",
-                              lora=LoRAConfig(rank=rank, alpha=rank / 4) if rank else None,
-                              attention="einsum" if (args.attention == "cudnn" and not gpu) else args.attention)
+        cfg = train_config(preset, rank, gpu, args.attention)
         images, prompt, tokens, nrmse = bench_train.inputs(cfg, sz["groups"], sz["k"])
         if not args.byte_prompt:
             prompt = shorten_prompt(prompt, LLAMA_TEXT_TOKENS, LLAMA_SUFFIX_TOKENS)

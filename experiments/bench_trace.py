@@ -18,8 +18,8 @@ sixth time"). Kernels:
   next call's queries (cuDNN on a GPU; "xla" on a CPU, where only the wiring is tested).
 
 With `--step`, the grouped `1b` step (the suite's shapes, cuDNN attention; or `llava-7b` + LoRA)
-is then timed over runs of 3, 6 and 24 steps (the slopes: a long run's step) and traced for 3
-calls, and its traced kernel time by kind is corrected by each kind's measured excess times its
+is then timed over runs of 3, 6 and 24 steps (the slopes: a long run's step; the suite's
+`bench_train.time_step`, whose training loops then run too) and traced for 3 calls, and its traced kernel time by kind is corrected by each kind's measured excess times its
 kernel count (`corrected`): the corrected busy time against the untraced long-run step says
 whether the excess is accounted for.
 
@@ -122,38 +122,28 @@ def corrected(profile: dict, kernels: dict) -> dict:
 
 
 def step(preset: str, quick: bool) -> dict:
-    """The suite's grouped train step of `preset` (cuDNN attention, bf16; `llava-7b` with LoRA
-    r = 512 on a bf16 base, as the suite's `train_lora` path; `tiny`, fp32 and einsum, with
-    `quick`): seconds a step over runs of 3, 6 and 24 (each after the one before, state donated
-    through), the slopes, and a 3-call trace."""
+    """The suite's grouped train step of `preset` (`bench_suite.train_config`: cuDNN attention,
+    bf16; `llava-7b` with LoRA r = 512, as the suite's `train_lora` path; `tiny` on a CPU's
+    settings, with `quick`), timed as the suite times it (`bench_train.time_step`: 3 steps after a
+    warm-up, then runs of 6 and 24): the runs, the slopes from 3 to 6 and from 6 to 24 steps, and a
+    3-call trace after them."""
     from experiments import bench_train
     from experiments.bench_latency import LLAMA_SUFFIX_TOKENS, LLAMA_TEXT_TOKENS, shorten_prompt
     from experiments.bench_profile import device_profile
-    from rmjax.models.lora import LoRAConfig
-    from rmjax.models.verifier import verifier_preset
+    from experiments.bench_suite import train_config
 
-    lora = preset == "llava-7b"
-    cfg = verifier_preset("tiny" if quick else preset, dtype="float32" if quick else "bfloat16",
-                          param_dtype="bfloat16" if lora else "float32",
-                          lora=LoRAConfig(rank=8 if quick else 512, alpha=2 if quick else 128) if lora else None,
-                          attention="einsum" if quick else "cudnn")
+    rank = (8 if quick else 512) if preset == "llava-7b" else 0
+    cfg = train_config("tiny" if quick else preset, rank, gpu=not quick, attention="cudnn")
     images, prompt, tokens, nrmse = bench_train.inputs(cfg, 2 if quick else 8, 8)
     batch = (images, shorten_prompt(prompt, LLAMA_TEXT_TOKENS, LLAMA_SUFFIX_TOKENS), tokens, nrmse)
     jitted, state, _ = bench_train.make_step(cfg, "grouped")
-    compiled = jitted.lower(state, *batch).compile()
-    state, loss = compiled(state, *batch)
-    jax.block_until_ready(loss)
-    runs = {}
-    for n in (3, 6, 24):
-        state, _, _, runs[n], _ = bench_train._run_steps(compiled, state, batch, n, [])
-    box = [state]
-
-    def one():
-        box[0], out = compiled(box[0], *batch)
-        return out
-
-    return {"runs_s": {str(n): s for n, s in runs.items()}, "slope_3_6_s": (runs[6] - runs[3]) / 3,
-            "slope_6_24_s": (runs[24] - runs[6]) / 18, "profile": device_profile(one, hlo_text=compiled.as_text())}
+    timing, traced = {}, {}
+    dt, _, _, _ = bench_train.time_step(jitted, state, batch, 3, timing=timing,
+                                        after=lambda one, compiled: traced.update(
+                                            device_profile(one, hlo_text=compiled.as_text())))
+    runs = {"3": 3 * dt, str(timing["steps"]): timing["first_s"], str(timing["longer_steps"]): timing["longer_s"]}
+    return {"runs_s": runs, "slope_3_6_s": (timing["first_s"] - 3 * dt) / (timing["steps"] - 3),
+            "slope_6_24_s": timing["step_s"], "profile": traced}
 
 
 def main(argv=None) -> int:

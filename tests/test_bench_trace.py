@@ -34,3 +34,17 @@ def test_each_chain_runs_one_more_link_of_kernels_for_each_step(tmp_path):
     got = json.loads(out.read_text())
     assert set(got["kernels"]) == {"update", "gemm", "attention"} and got["chains"] == [40, 200]
     assert all(k["untraced_s"] > 0 and "no device kernels" in k["error"] for k in got["kernels"].values())
+
+
+def test_the_step_is_timed_over_runs_of_3_6_and_24_steps_as_the_suite_times_it(tmp_path):
+    """`--step` (tiny shapes on a CPU): the runs `bench_train.time_step` takes, 3 steps after a
+    warm-up and then 6 and 24, and the slopes between them, by hand from those runs; no chains, so
+    no correction."""
+    out = tmp_path / "s.json"
+    assert bench_trace.main(["--out", str(out), "--quick", "--step", "--no-chains"]) == 0
+    st = json.loads(out.read_text())["step"]
+    runs = st["runs_s"]
+    assert st["preset"] == "1b" and sorted(runs, key=int) == ["3", "6", "24"] and "corrected" not in st
+    assert st["slope_3_6_s"] == pytest.approx((runs["6"] - runs["3"]) / 3)
+    assert st["slope_6_24_s"] == pytest.approx((runs["24"] - runs["6"]) / 18)
+    assert "no device kernels" in st["profile"]["error"]
